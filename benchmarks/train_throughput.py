@@ -22,6 +22,7 @@ shared, so ratios within a run are meaningful and absolute numbers drift.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import time
@@ -76,11 +77,14 @@ def plain_apply(params, adapters, obs, instruction, config):
     c = config
     b, n_obj = obs["objects"].shape[:2]
     d, h = c.d_model, c.num_heads
+    m = jnp.mean(instruction, -1, keepdims=True)
+    instruction = (instruction - m) * jax.lax.rsqrt(
+        jnp.mean(jnp.square(instruction - m), -1, keepdims=True) + c.layer_norm_eps)
     tokens = jnp.concatenate([
         _dense(instruction, params["embed_instruction"])[:, None],
         _dense(obs["proprio"], params["embed_proprio"])[:, None],
         _dense(obs["objects"].reshape(b * n_obj, -1), params["embed_object"]).reshape(
-            b, n_obj, d),
+            b, n_obj, d) * (1.0 + _dense(instruction, params["condition_object"])[:, None]),
         jnp.broadcast_to(params["action_queries"], (b, c.chunk, d)),
     ], axis=1)
     valid = jnp.concatenate([jnp.ones((b, 2)), obs["mask"], jnp.ones((b, c.chunk))], axis=1)
@@ -106,7 +110,8 @@ def plain_apply(params, adapters, obs, instruction, config):
 def plain_lora_loss(config):
     def loss_fn(adapters, params, batch, key):
         logits = plain_apply(params, adapters, batch.obs, batch.instruction, config)
-        nll = jax.vmap(policy_lib.action_nll)(logits, batch.actions, batch.valid)
+        nll = jax.vmap(functools.partial(policy_lib.action_nll, sigma=config.label_sigma))(
+            logits, batch.actions, batch.valid)
         m = training.weighted_mean(nll, batch.weight)
         return m, {"nll": m}
 

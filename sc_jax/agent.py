@@ -73,7 +73,7 @@ def make_agent(config: policy_lib.PolicyConfig, replan_every: int = 1) -> runner
         def plan(_):
             logits, _ = policy_lib.apply(params["base"], adapters, gates, state.obs,
                                          context["instruction"], config=config)
-            return policy_lib.greedy_actions(logits)
+            return policy_lib.decode_logits(logits, config.decode)
 
         replan = carry["step"] >= replan_every
         # Under the rollout's vmap this cond is a select: both branches run. Chunked execution

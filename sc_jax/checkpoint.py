@@ -154,6 +154,12 @@ def restore(directory: str | Path, *, kind: str | None = None,
     except CheckpointError:
         raise
     except Exception as err:  # Orbax/TensorStore raise many types for damaged files
+        msg = str(err)
+        if "Structure mismatch" in msg or "not found in metadata" in msg:
+            raise CheckpointError(
+                f"{directory}: the stored parameters have another structure than this version "
+                f"of sc_jax expects ({msg[:300]}…); it was written by an older model — train it "
+                f"again") from err
         raise CheckpointError(f"{directory}: the weights cannot be read ({type(err).__name__}: "
-                              f"{err}); the checkpoint is corrupt — write it again") from err
+                              f"{msg[:500]}); the checkpoint is corrupt — write it again") from err
     return {n: out[n] for n in names}, meta

@@ -67,10 +67,16 @@ class PolicyConfig:
     lora_alpha: float = 16.0  # s = α / r
     trace_scale: float = 0.03  # m per unit of the trace head's output (≈ one action step)
     layer_norm_eps: float = 1e-5
+    label_sigma: float = 2.0  # σ (in bins) of the Gaussian soft action labels; 0: one-hot
+    decode: str = "mean"  # action from the bin distribution: "mean" or "argmax"
 
     def __post_init__(self):
         if self.d_model % self.num_heads:
             raise ValueError(f"d_model {self.d_model} is not divisible by {self.num_heads} heads")
+        if self.decode not in ("mean", "argmax"):
+            raise ValueError(f"PolicyConfig.decode must be 'mean' or 'argmax', not {self.decode!r}")
+        if self.label_sigma < 0:
+            raise ValueError(f"PolicyConfig.label_sigma must be ≥ 0, got {self.label_sigma}")
         for f in ("d_model", "num_layers", "num_heads", "mlp_dim", "chunk", "num_bins"):
             if getattr(self, f) <= 0:
                 raise ValueError(f"PolicyConfig.{f} must be positive, got {getattr(self, f)}")
@@ -206,11 +212,21 @@ class PolicyNet(nn.Module):
         c = self.config
         b, n_obj = objects.shape[:2]
         queries = self.param("action_queries", nn.initializers.normal(0.02), (c.chunk, c.d_model))
+        # The sentence embedding is a unit vector in R^384 whose skill- and colour-specific part
+        # is a small share of it: standardise it before projecting (no learned scale/shift).
+        instruction = nn.LayerNorm(epsilon=c.layer_norm_eps, use_scale=False, use_bias=False,
+                                   name="ln_instruction")(instruction)
+        # Object tokens are modulated by the instruction (FiLM-style, x·(1 + W e)): each slot's
+        # own MLP can then tell whether it is the named object. With the instruction as a
+        # separate token only, the policy never learned to pick the named one of four dolls
+        # (S13, 800 demos: the first move chose the right doll in 23% of held-out episodes,
+        # chance 25%); with the modulation 95%.
         tokens = jnp.concatenate([
             nn.Dense(c.d_model, name="embed_instruction")(instruction)[:, None],
             nn.Dense(c.d_model, name="embed_proprio")(proprio)[:, None],
             nn.Dense(c.d_model, name="embed_object")(
-                objects.reshape(b * n_obj, -1)).reshape(b, n_obj, c.d_model),
+                objects.reshape(b * n_obj, -1)).reshape(b, n_obj, c.d_model)
+            * (1.0 + nn.Dense(c.d_model, name="condition_object")(instruction)[:, None]),
             jnp.broadcast_to(queries, (b, c.chunk, c.d_model)),
         ], axis=1)
         valid = jnp.concatenate([jnp.ones((b, 2)), mask, jnp.ones((b, c.chunk))], axis=1)
@@ -340,20 +356,61 @@ def greedy_actions(logits: jax.Array) -> jax.Array:
     return decode(jnp.argmax(logits, axis=-1), logits.shape[-1])
 
 
-def action_nll(logits: jax.Array, actions: jax.Array, valid: jax.Array) -> jax.Array:
-    """Eq. 4 for one sample: mean NLL of the z × 5 action tokens over the valid steps.
+def mean_actions(logits: jax.Array) -> jax.Array:
+    """The expected action chunk `[..., chunk, 5]` under the bins' distribution (bin centres
+    weighted by their softmax probabilities); the grip snapped to ±1 as in `decode`."""
+    p = jax.nn.softmax(logits, axis=-1)
+    a = jnp.sum(p * bin_centres(logits.shape[-1]), axis=-1)
+    return a.at[..., GRIP].set(jnp.where(a[..., GRIP] > 0, 1.0, -1.0))
+
+
+def decode_logits(logits: jax.Array, mode: str = "mean") -> jax.Array:
+    """Actions from logits by `PolicyConfig.decode`: `"mean"` or `"argmax"`."""
+    if mode == "mean":
+        return mean_actions(logits)
+    if mode == "argmax":
+        return greedy_actions(logits)
+    raise ValueError(f"decode must be 'mean' or 'argmax', not {mode!r}")
+
+
+def soft_labels(actions: jax.Array, num_bins: int, sigma: float) -> jax.Array:
+    """Target distributions `[..., num_bins]` of continuous actions `[...]` in [-1, 1].
+
+    `sigma = 0`: one-hot at `discretize(actions)` (Eq. 4's token). `sigma > 0`: the mass of a
+    Gaussian N(a, (σ·bin width)²) falling in each bin (its CDF at the bin edges), renormalised
+    over [-1, 1] — the "HL-Gauss" histogram loss (Imani & White 2018; Farebrother et al. 2024).
+    """
+    if sigma == 0:
+        return jax.nn.one_hot(discretize(actions, num_bins), num_bins)
+    edges = -1.0 + jnp.arange(num_bins + 1) * (2.0 / num_bins)
+    a = jnp.clip(actions, -1.0, 1.0)[..., None]
+    cdf = jax.scipy.stats.norm.cdf((edges - a) / (sigma * 2.0 / num_bins))
+    mass = cdf[..., 1:] - cdf[..., :-1]
+    return mass / jnp.sum(mass, axis=-1, keepdims=True)
+
+
+def action_nll(logits: jax.Array, actions: jax.Array, valid: jax.Array,
+               sigma: float = 0.0) -> jax.Array:
+    """Eq. 4 for one sample: mean cross-entropy of the z × 5 action tokens over valid steps.
+
+    Departure (measured, stated): with `sigma > 0` (the default policy uses 2 bins) the target
+    of each token is `soft_labels` instead of a one-hot bin — 256 unordered classes made the
+    policy treat neighbouring bins as unrelated; with soft labels and mean decoding the S13
+    policy closed the gripper within 2 cm of an object in 28% of held-out episodes instead of
+    11%. `sigma = 0` is exactly Eq. 4's negative log-likelihood.
 
     Args:
       logits: `[chunk, 5, bins]`.
       actions: `[chunk, 5]` continuous targets a_t … a_{t+z−1}.
       valid: `[chunk]` 1 where the step is inside the episode.
+      sigma: label width in bins (0: one-hot).
 
     Returns:
-      scalar: `Σ_{k,j} valid_k · (−log p(tok_kj)) / (5 · Σ_k valid_k)`.
+      scalar: `Σ_{k,j} valid_k · H(q_kj, p_kj) / (5 · Σ_k valid_k)`.
     """
-    tok = discretize(actions, logits.shape[-1])
+    q = soft_labels(actions, logits.shape[-1], sigma)
     logp = jax.nn.log_softmax(logits, axis=-1)
-    nll = -jnp.take_along_axis(logp, tok[..., None], axis=-1)[..., 0]  # [chunk, 5]
+    nll = -jnp.sum(q * logp, axis=-1)  # [chunk, 5]
     w = valid.astype(nll.dtype)
     return jnp.sum(nll * w[:, None]) / (ACTION_DIM * jnp.maximum(jnp.sum(w), 1.0))
 
@@ -385,7 +442,8 @@ def flops_per_sample(config: PolicyConfig, rank: int | None = None) -> int:
     c, t = config, config.num_tokens
     d, m = c.d_model, c.mlp_dim
     o = obs_lib.spec()
-    embed = 2 * (c.text_dim * d + o["proprio"][0] * d + o["objects"][0] * o["objects"][1] * d)
+    # instruction token and the object modulation (two text maps), proprio, object slots
+    embed = 2 * (2 * c.text_dim * d + o["proprio"][0] * d + o["objects"][0] * o["objects"][1] * d)
     layer = 2 * t * (4 * d * d + 2 * d * m) + 2 * 2 * t * t * d
     if rank:
         layer += 2 * t * rank * sum(i + j for i, j in c.adapted_shapes().values())

@@ -99,16 +99,6 @@ def up_z(q: jax.Array) -> jax.Array:
     return 1 - 2 * (x * x + y * y)
 
 
-def pending_setpoint(e: emb.Embodiment, info: dict[str, Any]) -> jax.Array:
-    """Controller setpoint `[4]` (xyz, yaw) after the actions still waiting in the latency queue."""
-    target = info["target"]
-    if e.latency > 0:
-        q = info["queue"]
-        target = target + jnp.concatenate(
-            [q[:, :3].sum(0) * e.max_dpos, q[:, 3:4].sum(0) * e.max_dyaw])
-    return target
-
-
 def pending_grip(e: emb.Embodiment, info: dict[str, Any]) -> jax.Array:
     """The newest gripper command `[]` in {-1, 1}: queued (latency) or executed."""
     if e.latency > 0:
@@ -251,7 +241,7 @@ class SkillEnv:
         else:
             executed = action
         tcp = emb.tcp_from_qpos(e, state.data.qpos)
-        info["target"] = emb.integrate_action(e, info["target"], executed, tcp)
+        info["target"] = emb.setpoint_from_action(e, executed, tcp, state.data.qpos[3])
         grip = jnp.where(executed[4] > 0, 1.0, -1.0)
         info["grip_age"] = jnp.where(grip == info["grip"], info["grip_age"] + 1, 0)
         info["grip"] = grip
@@ -284,20 +274,12 @@ class SkillEnv:
         tcp = emb.tcp_from_qpos(e, data.qpos)
         tcp_obs = tcp + e.obs_noise * jax.random.normal(k_tcp, (3,))
         yaw = data.qpos[3]
-        # The controller's setpoint (after the actions still in the latency queue) relative to
-        # the TCP: a robot knows what it has commanded. Actions are setpoint increments, so
-        # without it the expert's action is not a function of the observation (the setpoint
-        # leads the TCP while it moves) and behaviour cloning cannot fit it.
-        setpoint = pending_setpoint(e, info)
         proprio = jnp.concatenate([
             tcp_obs,
             jnp.stack([jnp.sin(yaw), jnp.cos(yaw)]),
             emb.finger_opening(e, data.qpos)[None],
             info["grip"][None],
-            data.qvel[:3],
             jax.nn.one_hot(e.index, 2),
-            obs_lib.SETPOINT_SCALE * (setpoint[:3] - tcp),
-            (setpoint[3] - yaw)[None],
             # How long the gripper has held its command (a robot's own clock: experts wait
             # for a grasp to settle before lifting), and the command still in the queue.
             jnp.minimum(info["grip_age"], obs_lib.GRIP_AGE_MAX)[None] / obs_lib.GRIP_AGE_MAX,

@@ -38,7 +38,8 @@ from safetensors.numpy import load_file, save_file
 from tasks import obs as obs_lib
 
 FORMAT = "sc-jax-demos"
-FORMAT_VERSION = 4  # 2: + controller setpoint; 3: + gripper age, queued command; 4: dm
+FORMAT_VERSION = 5  # 2: + controller setpoint; 3: + gripper age, queued command; 4: dm;
+# 5: actions are deltas from the measured pose; no velocity or setpoint in proprio
 ARRAYS = "arrays.safetensors"
 META = "meta.json"
 

@@ -9,12 +9,12 @@ noise-free) state — e.g. "above the blue button", "on the blue button", "above
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from tasks.core import State, pending_setpoint
+from tasks.core import State
 from tasks.embodiment import Embodiment, tcp_from_qpos
 
 OPEN, CLOSE = -1.0, 1.0
@@ -35,9 +35,9 @@ def init_carry() -> dict[str, jax.Array]:
             "held": jnp.zeros((), jnp.int32)}
 
 
-def pending_target(e: Embodiment, info: dict[str, Any]) -> jax.Array:
-    """Controller target `[4]` after the actions still waiting in the latency queue."""
-    return pending_setpoint(e, info)
+def reference(e: Embodiment, state: State) -> jax.Array:
+    """The pose `[4]` (TCP xyz, yaw) that an action is a delta from: the measured one."""
+    return jnp.concatenate([tcp_from_qpos(e, state.data.qpos), state.data.qpos[3:4]])
 
 
 def follow(
@@ -56,7 +56,7 @@ def follow(
     hold = jnp.asarray([w.hold for w in waypoints])[phase]
     timeout = jnp.asarray([w.timeout for w in waypoints])[phase]
 
-    target = pending_target(e, state.info)
+    target = reference(e, state)
     dpos = jnp.clip((pos - target[:3]) / e.max_dpos, -1.0, 1.0)
     dyaw = jnp.clip((yaw - target[3]) / e.max_dyaw, -1.0, 1.0)
     action = jnp.concatenate([dpos, dyaw[None], jnp.asarray(grip, jnp.float32)[None]])

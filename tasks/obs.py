@@ -2,9 +2,8 @@
 
 An observation is a dict of three arrays (unbatched shapes):
 - `proprio: [PROPRIO_DIM]` — tool-centre-point position (3), yaw as (sin, cos) (2), finger
-  opening in [0, 1] (1), last gripper command in {-1, 1} (1), TCP velocity (3), embodiment
-  one-hot (2: Franka, UR5), the controller setpoint relative to the TCP (3, in units of
-  1 / SETPOINT_SCALE m) and its yaw offset (1, rad), the steps the gripper has held its
+  opening in [0, 1] (1), last gripper command in {-1, 1} (1), embodiment one-hot (2: Franka,
+  UR5), the steps the gripper has held its
   command (1, ÷ GRIP_AGE_MAX, saturating) and the newest (queued) gripper command (1).
 - `objects: [MAX_OBJECTS, OBJECT_DIM]` — one feature vector per object slot:
   kind one-hot (`NUM_KINDS`), colour RGB (3), position (3), position relative to the TCP (3),
@@ -21,10 +20,12 @@ import jax
 import jax.numpy as jnp
 
 MAX_OBJECTS = 8
-PROPRIO_DIM = 18
+PROPRIO_DIM = 11
+# No TCP velocity and no controller setpoint: both reveal the motion under way, and a policy
+# cloned from demonstrations copied it (it continued the current motion) instead of reading the
+# instruction and the objects (measured on S13: held-out target selection at chance).
 GRIP_AGE_MAX = 20
 POS_SCALE = 10.0  # object positions and sizes in decimetres
-SETPOINT_SCALE = 10.0  # setpoint − TCP in decimetres
 EMBODIMENT_IDS = {"franka": 0, "ur5": 1}
 
 # Every kind of object slot in the 18 skills and the pretraining primitives. Appending is

@@ -93,9 +93,12 @@ def test_gate_nets_read_the_hidden_mean_entering_each_layer(setup):
     def dense(x, name):
         return x @ params[name]["kernel"] + params[name]["bias"]
 
-    tok = jnp.concatenate([dense(emb, "embed_instruction")[None],
+    e_std = (emb - emb.mean()) / np.sqrt(emb.var() + CFG.layer_norm_eps)  # ln_instruction
+    film = 1.0 + dense(e_std, "condition_object")
+    tok = jnp.concatenate([dense(e_std, "embed_instruction")[None],
                            dense(obs["proprio"], "embed_proprio")[None],
-                           dense(obs["objects"][:3], "embed_object"), params["action_queries"]])
+                           dense(obs["objects"][:3], "embed_object") * film,
+                           params["action_queries"]])
     np.testing.assert_allclose(em[0], tok.mean(0), rtol=1e-5, atol=1e-6)
 
 
@@ -248,10 +251,52 @@ def test_action_nll_uniform_logits_and_mask():
     assert float(P.token_accuracy(sharp, act, jnp.ones(4))) == 1.0
 
 
+def test_soft_labels_match_a_numpy_gaussian_histogram():
+    from math import erf, sqrt
+
+    nb, sigma = 16, 1.5
+    a = np.array([-1.0, -0.93, -0.2, 0.0, 0.41, 0.999])
+    edges = -1 + np.arange(nb + 1) * 2 / nb
+    w = sigma * 2 / nb
+    cdf = np.array([[0.5 * (1 + erf((e - x) / (w * sqrt(2)))) for e in edges] for x in a])
+    ref = np.diff(cdf, axis=1)
+    ref /= ref.sum(1, keepdims=True)
+    got = P.soft_labels(jnp.asarray(a, jnp.float32), nb, sigma)
+    np.testing.assert_allclose(got, ref, atol=1e-6)
+    np.testing.assert_allclose(got.sum(-1), 1.0, atol=1e-6)
+    # σ = 0 is the one-hot of Eq. 4's token, and the loss then equals −log p of that token.
+    np.testing.assert_array_equal(P.soft_labels(jnp.asarray(a), nb, 0.0),
+                                  np.eye(nb)[np.asarray(P.discretize(jnp.asarray(a), nb))])
+    logits = jax.random.normal(jax.random.key(3), (4, 5, nb))
+    act = jax.random.uniform(jax.random.key(4), (4, 5), minval=-1, maxval=1)
+    logp = np.asarray(jax.nn.log_softmax(logits, -1))
+    tok = np.asarray(P.discretize(act, nb))
+    hard = -np.take_along_axis(logp, tok[..., None], -1)[..., 0].mean()
+    np.testing.assert_allclose(P.action_nll(logits, act, jnp.ones(4), sigma=0.0), hard, rtol=1e-5)
+    q = np.asarray(P.soft_labels(act, nb, sigma))
+    np.testing.assert_allclose(P.action_nll(logits, act, jnp.ones(4), sigma=sigma),
+                               -(q * logp).sum(-1).mean(), rtol=1e-5)
+
+
+def test_mean_decoding_is_the_expected_bin_centre():
+    nb = 8
+    logits = jax.random.normal(jax.random.key(5), (2, 5, nb))
+    p = np.exp(np.asarray(logits)) / np.exp(np.asarray(logits)).sum(-1, keepdims=True)
+    centres = -1 + (np.arange(nb) + 0.5) * 2 / nb
+    ref = (p * centres).sum(-1)
+    got = np.asarray(P.decode_logits(logits, "mean"))
+    np.testing.assert_allclose(got[:, :4], ref[:, :4], atol=1e-6)
+    np.testing.assert_array_equal(got[:, 4], np.where(ref[:, 4] > 0, 1.0, -1.0))
+    np.testing.assert_array_equal(P.decode_logits(logits, "argmax"), P.greedy_actions(logits))
+    with pytest.raises(ValueError, match="decode"):
+        P.decode_logits(logits, "sample")
+
+
 def test_flops_count_matches_a_hand_count_for_tiny():
-    # tiny: d 32, mlp 64, 14 tokens, 2 layers, chunk 4, 32 bins; proprio 18 (tasks.obs).
+    # tiny: d 32, mlp 64, 14 tokens, 2 layers, chunk 4, 32 bins; proprio 11 (tasks.obs).
     d, m, t = 32, 64, 14
-    embed = 2 * (384 * d + 18 * d + 8 * 56 * d)  # text, proprio (18), object slots (56)
+    # text (token + object modulation), proprio (11), object slots (56)
+    embed = 2 * (2 * 384 * d + 11 * d + 8 * 56 * d)
     layer = 2 * t * (4 * d * d + 2 * d * m) + 4 * t * t * d
     head = 2 * 4 * d * (5 * 32 + 3)
     assert P.flops_per_sample(CFG) == embed + 2 * layer + head
@@ -270,7 +315,8 @@ def test_agent_executes_chunks_with_the_chosen_replanning(setup):
     obs = [_obs(jax.random.key(30 + i)) for i in range(5)]
     ap = agent.agent_params(params, _random_adapters(jax.random.key(4), CFG))
     ctx = {"instruction": emb}
-    plans = [P.greedy_actions(P.apply(params, ap["adapters"], None, o, emb, config=CFG)[0])
+    plans = [P.decode_logits(P.apply(params, ap["adapters"], None, o, emb, config=CFG)[0],
+                             CFG.decode)
              for o in obs]
     for every in (1, 2, 4):
         pol = agent.make_agent(CFG, every)
@@ -279,7 +325,7 @@ def test_agent_executes_chunks_with_the_chosen_replanning(setup):
         for t in range(5):
             a, carry = pol.apply(ap, ctx, carry, _State(obs[t]), jax.random.key(0))
             start = t - t % every  # the step whose observation planned this action
-            np.testing.assert_array_equal(a, plans[start][t - start])
+            np.testing.assert_allclose(a, plans[start][t - start], atol=1e-6)
     with pytest.raises(ValueError, match="replan_every"):
         agent.make_agent(CFG, CFG.chunk + 1)
 

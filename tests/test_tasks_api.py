@@ -42,8 +42,14 @@ def test_latency_delays_the_command_by_one_step(env, jitted):
     s1 = step(s, a)
     np.testing.assert_allclose(np.asarray(s1.info["target"]), t0)  # the queued zero ran
     s2 = step(s1, jnp.zeros(5))
-    moved = np.asarray(s2.info["target"])[0] - t0[0]
-    assert moved == pytest.approx(env.embodiment.max_dpos, rel=1e-5)
+    # The executed action moved the setpoint from the measured TCP of that step (not from the
+    # previous setpoint): exactly max_dpos ahead along x, level in y and z.
+    tcp1 = np.asarray(env.tcp(s1.data))
+    lead = np.asarray(s2.info["target"])[:3] - tcp1
+    np.testing.assert_allclose(lead, [env.embodiment.max_dpos, 0.0, 0.0], atol=1e-6)
+    s3 = step(s2, jnp.zeros(5))  # the queued zero: the setpoint falls back onto the TCP
+    np.testing.assert_allclose(np.asarray(s3.info["target"])[:3], np.asarray(env.tcp(s2.data)),
+                               atol=1e-6)
 
 
 def test_diverged_simulation_ends_episode_without_nan(env, jitted):

@@ -75,7 +75,7 @@ def follow_straight(e, state, carry, waypoints):
     action, new = ex.follow(e, state, carry, waypoints)
     phase = jnp.minimum(carry["phase"], len(waypoints) - 1)
     pos = jnp.stack([jnp.asarray(w.pos, jnp.float32) for w in waypoints])[phase]
-    diff = (pos - ex.pending_target(e, state.info)[:3]) / e.max_dpos
+    diff = (pos - ex.reference(e, state)[:3]) / e.max_dpos
     dpos = diff / jnp.maximum(1.0, jnp.max(jnp.abs(diff)))
     return action.at[:3].set(dpos), new
 
