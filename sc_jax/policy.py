@@ -9,7 +9,13 @@ random order per episode, so the policy is permutation-invariant over them by co
 Output: logits `[chunk, 5, num_bins]` of the next z = `chunk` actions, every dimension
 discretised into 256 bins over [-1, 1] (LLARVA/RT-2-style action tokens), decoded in parallel
 from the action-query tokens; and the auxiliary future end-effector trace `[chunk, 3]` (the
-analogue of LLARVA's visual trace), regressed from the same tokens.
+analogue of LLARVA's visual trace), regressed from the same tokens. Training targets are
+Gaussian soft labels over the bins (`PolicyConfig.label_sigma`, 0 = Eq. 4's one-hot) and the
+executed action is the mean of each bin distribution (`PolicyConfig.decode`); see `action_nll`.
+
+Conditioning: the instruction token is one token among the others, and every object token is
+also modulated by the instruction, `embed(o)·(1 + W e)` (FiLM-style), so that a slot's own
+MLP can tell whether it is the object the instruction names (measured in `PolicyNet`).
 
 LoRA (SPEC §2): in every layer the attention maps q, k, v, o and both MLP maps are computed by
 `sc_jax.lora.apply` with an adapter from the `adapters` pytree — a tuple with one dict per layer,

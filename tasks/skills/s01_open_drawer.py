@@ -113,6 +113,7 @@ class DrawerCabinet(PosedBodies, SkillEnv):
     pull_to: ClassVar[float] = 0.17  # expert's target opening
     push_past: ClassVar[float] = 0.03  # expert's target beyond closed
     grip_offset: ClassVar[float] = 0.008  # expert grips this far past the bar's axis
+    push_gap: ClassVar[float] = 0.02  # closing: closed pads this far in front of the bar
     posed_bodies = ("cabinet",)
 
     @property
@@ -233,9 +234,15 @@ class DrawerCabinet(PosedBodies, SkillEnv):
         # Grip slightly on the far side of the bar from the motion: the closed pads then hook
         # the bar (their contact normals point along the motion) besides squeezing it.
         grasp = handle - sign * self.grip_offset * pull
+        # Closing: the fingers close first and push the bar from the robot's side like a
+        # paddle. Gripping the bar and shoving it home pulled it out of the UR5's pads once
+        # actions became deltas from the measured pose (S18 closing: 0 of 16 episodes).
+        closing = goal_open == 0
+        grasp = jnp.where(closing, handle + self.push_gap * pull, grasp)
+        first = jnp.where(closing, ex.CLOSE, ex.OPEN)
         wps = [
-            ex.Waypoint(handle + 0.09 * pull, yaw=yaw, tol=0.02, timeout=40),
-            ex.Waypoint(grasp, yaw=yaw, tol=0.008, timeout=25),
+            ex.Waypoint(handle + 0.09 * pull, yaw=yaw, grip=first, tol=0.02, timeout=40),
+            ex.Waypoint(grasp, yaw=yaw, grip=first, tol=0.008, timeout=25),
             ex.Waypoint(grasp, yaw=yaw, grip=ex.CLOSE, tol=0.03, hold=4),
             ex.Waypoint(goal, yaw=yaw, grip=ex.CLOSE, tol=0.01, timeout=200),
         ]
