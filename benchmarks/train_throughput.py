@@ -104,7 +104,8 @@ def plain_apply(params, adapters, obs, instruction, config):
         x = x + _dense(y, p["mlp_out"], a["mlp_out"], s)
     out = _ln(x.reshape(b, t, d)[:, -c.chunk:].reshape(b * c.chunk, d), params["ln_out"],
               c.layer_norm_eps)
-    return _dense(out, params["action_head"]).reshape(b, c.chunk, 5, c.num_bins)
+    head = adapters[-1].get(policy_lib.HEAD)
+    return _dense(out, params["action_head"], head, s).reshape(b, c.chunk, 5, c.num_bins)
 
 
 def plain_lora_loss(config):

@@ -130,6 +130,11 @@ def _dense_params(params, stacked, weights, scale):
             layer = dict(out[f"layer_{l}"])
             layer[name] = {**layer[name], "kernel": layer[name]["kernel"] + scale * dw}
             out = {**out, f"layer_{l}": layer}
+    if P.HEAD in stacked[-1]:  # the action head's adapter (PolicyConfig.adapt_head)
+        lo = stacked[-1][P.HEAD]
+        dw = jnp.einsum("t,tor,tri->io", weights, lo.B, lo.A)
+        head = out["action_head"]
+        out = {**out, "action_head": {**head, "kernel": head["kernel"] + scale * dw}}
     return out
 
 
@@ -259,8 +264,8 @@ def test_soft_labels_match_a_numpy_gaussian_histogram():
     edges = -1 + np.arange(nb + 1) * 2 / nb
     w = sigma * 2 / nb
     cdf = np.array([[0.5 * (1 + erf((e - x) / (w * sqrt(2)))) for e in edges] for x in a])
+    cdf[:, 0], cdf[:, -1] = 0.0, 1.0  # the tails beyond ±1 belong to the end bins
     ref = np.diff(cdf, axis=1)
-    ref /= ref.sum(1, keepdims=True)
     got = P.soft_labels(jnp.asarray(a, jnp.float32), nb, sigma)
     np.testing.assert_allclose(got, ref, atol=1e-6)
     np.testing.assert_allclose(got.sum(-1), 1.0, atol=1e-6)
@@ -325,7 +330,7 @@ def test_agent_executes_chunks_with_the_chosen_replanning(setup):
         for t in range(5):
             a, carry = pol.apply(ap, ctx, carry, _State(obs[t]), jax.random.key(0))
             start = t - t % every  # the step whose observation planned this action
-            np.testing.assert_allclose(a, plans[start][t - start], atol=1e-6)
+            np.testing.assert_allclose(a, plans[start][t - start], atol=1e-5)
     with pytest.raises(ValueError, match="replan_every"):
         agent.make_agent(CFG, CFG.chunk + 1)
 

@@ -94,20 +94,41 @@ def _tiny_data(capacity=64, n=40, seed=0):
     return T.to_device(host, capacity=capacity, table_rows=16)
 
 
-def test_tiny_policy_overfits_a_tiny_dataset():
+@pytest.mark.parametrize("sigma", [0.0, 2.0])
+def test_tiny_policy_overfits_a_tiny_dataset(sigma):
+    cfg = CFG.replace(label_sigma=sigma)
     data = _tiny_data()
-    params = P.init_params(jax.random.key(0), CFG)
+    params = P.init_params(jax.random.key(0), cfg)
     opt = optax.adam(3e-3)
-    epoch = T.make_train_epoch(T.bc_loss(CFG, train="base"), opt, 8)
+    epoch = T.make_train_epoch(T.bc_loss(cfg, train="base"), opt, 8)
     state = T.init_state(params, opt)
     state, hist = T.fit(epoch, state, None, data, jax.random.key(1), 60, progress=False)
-    # 40 samples, 4 distinct targets of 20 tokens each; chance accuracy is 1/32.
+    # 40 samples, 4 distinct targets of 20 tokens each; chance accuracy is 1/32. With soft
+    # labels the loss is bounded below by the labels' entropy H(q), not 0.
+    q = P.soft_labels(jnp.asarray(data.actions[:40]), cfg.num_bins, sigma)
+    floor = float(-jnp.sum(q * jnp.log(jnp.maximum(q, 1e-30)), -1).mean())
     assert hist[0]["token_acc"] < 0.3
-    assert hist[-1]["token_acc"] > 0.99 and hist[-1]["nll"] < 0.1
+    assert hist[-1]["nll"] - floor < 0.1
+    if sigma == 0.0:
+        assert hist[-1]["token_acc"] > 0.99
+    # The decoded actions reproduce the targets: within a bin (2 / 32) of each one away from
+    # ±1; near ±1 the soft label's tail is folded into the end bin, which biases the mean
+    # inwards by at most σ_w·φ(0) ≈ 0.4·σ_w (σ_w = σ·bin width) — plus the bin.
+    logits, _ = P.apply(state.trainable, None, None, {"proprio": data.proprio[:40],
+                        "objects": data.objects[:40], "mask": data.mask[:40]},
+                        data.embeddings[data.instruction[:40]], config=cfg)
+    act = np.asarray(P.decode_logits(logits, cfg.decode))[..., :4]
+    tgt = np.asarray(data.actions[:40, ..., :4])
+    bin_w, sigma_w = 2 / cfg.num_bins, sigma * 2 / cfg.num_bins
+    inner = np.abs(tgt) < 1 - 3 * sigma_w
+    assert np.max(np.abs(act - tgt)[inner]) < bin_w
+    assert np.max(np.abs(act - tgt)) < bin_w + 0.4 * sigma_w
     assert int(state.step) == 60 * 5  # ceil(40 / 8) = 5 active steps per epoch
-    ev = T.make_evaluate(T.bc_loss(CFG, train="base"), 16)(state.trainable, None, data,
+    ev = T.make_evaluate(T.bc_loss(cfg, train="base"), 16)(state.trainable, None, data,
                                                             jax.random.key(0))
-    assert float(ev["token_acc"]) > 0.99
+    assert float(ev["nll"]) - floor < 0.1
+    if sigma == 0.0:
+        assert float(ev["token_acc"]) > 0.99
 
 
 def test_adapters_train_and_the_base_stays_frozen():
