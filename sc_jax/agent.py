@@ -76,9 +76,14 @@ def make_agent(config: policy_lib.PolicyConfig, replan_every: int = 1) -> runner
             return policy_lib.decode_logits(logits, config.decode)
 
         replan = carry["step"] >= replan_every
-        # Under the rollout's vmap this cond is a select: both branches run. Chunked execution
-        # is a behavioural choice here, not a saving.
-        chunk = jax.lax.cond(replan, plan, lambda _: carry["chunk"], None)
+        # A select, not `lax.cond`: under the rollout's vmap a cond is a select anyway (both
+        # branches run; chunked execution is a behavioural choice, not a saving), and with
+        # `lax.cond` here the policy inside `tasks.runner.rollout`'s vmapped `while_loop`
+        # computed other actions than the same policy applied to the same observations outside
+        # it whenever adapters were given (measured with jax 0.10 on CPU: first-step yaw −0.10
+        # instead of −0.92; LoRA oracles at 0–3% success while teacher-forced errors were
+        # small). `tests/test_stream.py` checks rollout actions against direct application.
+        chunk = jnp.where(replan, plan(None), carry["chunk"])
         step = jnp.where(replan, 0, carry["step"])
         return chunk[step], {"chunk": chunk, "step": step + 1}
 

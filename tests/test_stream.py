@@ -260,3 +260,33 @@ def test_no_sot_drops_the_penalty(two_stage_data, encoder):
     assert "sot" in m1 and "sot" not in m0 and float(m1["sot"]) > 0
     np.testing.assert_allclose(float(with_sot) - float(without), 0.1 * float(m1["sot"]),
                                rtol=1e-5)
+
+
+def test_rollout_actions_equal_the_policy_applied_to_the_recorded_observations():
+    """Inside `tasks.runner.rollout` (vmap of a while_loop) the agent acts exactly as the
+    policy applied to the same observations outside it — with adapters on, including the
+    action head's (measured once to differ when the agent used `lax.cond`)."""
+    from sc_jax import agent
+    from tasks import runner
+
+    pc = policy_lib.PolicyConfig()  # the default policy: the tiny one did not show the fault
+    params = policy_lib.init_params(jax.random.key(0), pc)
+    ad = policy_lib.init_adapters(jax.random.key(1), pc)
+    ad = jax.tree.map(lambda x: x + 0.3 * jax.random.normal(jax.random.key(2), x.shape), ad)
+    env = tasks.make("S13")
+    n, key = 4, jax.random.key(3)
+    eps = runner.sample_episodes(env, key, n, "train")
+    emb = jax.random.normal(jax.random.key(4), (n, pc.text_dim))
+    ctx = {"instruction": emb / jnp.linalg.norm(emb, axis=-1, keepdims=True)}
+    for every in (1, pc.chunk):
+        res = runner.rollout(agent.make_agent(pc, every), env, key, n, 12,
+                             params=agent.agent_params(params, ad), context=ctx, episodes=eps,
+                             record=True)
+        obs, act = res.trajectory["obs"], np.asarray(res.trajectory["action"])
+        for t in range(0, 12, every):
+            o = jax.tree.map(lambda x: jnp.asarray(x[:, t]), obs)
+            logits, _ = policy_lib.apply(params, ad, None, o, ctx["instruction"], config=pc)
+            plan = np.asarray(policy_lib.decode_logits(logits, pc.decode))
+            for j in range(every):
+                live = res.length > t + j
+                np.testing.assert_allclose(act[live, t + j], plan[live, j], atol=1e-4)
