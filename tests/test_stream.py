@@ -284,7 +284,7 @@ def test_rollout_actions_equal_the_policy_applied_to_the_recorded_observations()
                              record=True)
         obs, act = res.trajectory["obs"], np.asarray(res.trajectory["action"])
         for t in range(0, 12, every):
-            o = jax.tree.map(lambda x: jnp.asarray(x[:, t]), obs)
+            o = jax.tree.map(lambda x, t=t: jnp.asarray(x[:, t]), obs)
             logits, _ = policy_lib.apply(params, ad, None, o, ctx["instruction"], config=pc)
             plan = np.asarray(policy_lib.decode_logits(logits, pc.decode))
             for j in range(every):
