@@ -22,7 +22,6 @@ shared, so ratios within a run are meaningful and absolute numbers drift.
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import math
 import time
@@ -111,8 +110,7 @@ def plain_apply(params, adapters, obs, instruction, config):
 def plain_lora_loss(config):
     def loss_fn(adapters, params, batch, key):
         logits = plain_apply(params, adapters, batch.obs, batch.instruction, config)
-        nll = jax.vmap(functools.partial(policy_lib.action_nll, sigma=config.label_sigma))(
-            logits, batch.actions, batch.valid)
+        nll = policy_lib.batch_nll(logits, batch.actions, batch.valid, config)
         m = training.weighted_mean(nll, batch.weight)
         return m, {"nll": m}
 

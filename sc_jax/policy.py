@@ -227,6 +227,7 @@ class PolicyNet(nn.Module):
         queries = self.param("action_queries", nn.initializers.normal(0.02), (c.chunk, c.d_model))
         # The sentence embedding is a unit vector in R^384 whose skill- and colour-specific part
         # is a small share of it: standardise it before projecting (no learned scale/shift).
+        # Measured on its own it changed nothing (S13 selection 44% with and without it).
         instruction = nn.LayerNorm(epsilon=c.layer_norm_eps, use_scale=False, use_bias=False,
                                    name="ln_instruction")(instruction)
         # Object tokens are modulated by the instruction (FiLM-style, x·(1 + W e)): each slot's
@@ -436,6 +437,13 @@ def action_nll(logits: jax.Array, actions: jax.Array, valid: jax.Array,
     nll = -jnp.sum(q * logp, axis=-1)  # [chunk, 5]
     w = valid.astype(nll.dtype)
     return jnp.sum(nll * w[:, None]) / (ACTION_DIM * jnp.maximum(jnp.sum(w), 1.0))
+
+
+def batch_nll(logits: jax.Array, actions: jax.Array, valid: jax.Array,
+              config: PolicyConfig) -> jax.Array:
+    """`action_nll` of every sample of a batch `[B]`, with the config's label width."""
+    return jax.vmap(lambda lg, a, v: action_nll(lg, a, v, config.label_sigma))(
+        logits, actions, valid)
 
 
 def trace_loss(trace: jax.Array, target: jax.Array, valid: jax.Array, config: PolicyConfig):

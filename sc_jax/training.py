@@ -354,8 +354,7 @@ def bc_loss(config: policy_lib.PolicyConfig, *, train: str = "adapters",
         params, adapters = (frozen, trainable) if train == "adapters" else (trainable, None)
         logits, aux = policy_lib.apply(params, adapters, gates, batch.obs,
                                                batch.instruction, config=config)
-        nll = jax.vmap(functools.partial(policy_lib.action_nll, sigma=config.label_sigma))(
-            logits, batch.actions, batch.valid)
+        nll = policy_lib.batch_nll(logits, batch.actions, batch.valid, config)
         acc = jax.vmap(policy_lib.token_accuracy)(logits, batch.actions, batch.valid)
         metrics = {"nll": weighted_mean(nll, batch.weight),
                    "token_acc": weighted_mean(acc, batch.weight)}

@@ -115,8 +115,7 @@ def skillscrafter_loss(pc: policy_lib.PolicyConfig, cfg: SkillsCrafterConfig,
         logits, aux = policy_lib.apply(
             frozen["base"], adapters, trainable["gates"] if ggm else fixed_gates, batch.obs,
             batch.instruction, config=pc, gate_noise=ggm, gate_key=key if ggm else None)
-        nll = jax.vmap(functools.partial(policy_lib.action_nll, sigma=pc.label_sigma))(
-            logits, batch.actions, batch.valid)
+        nll = policy_lib.batch_nll(logits, batch.actions, batch.valid, pc)
         acc = jax.vmap(policy_lib.token_accuracy)(logits, batch.actions, batch.valid)
         m = {"nll": training.weighted_mean(nll, batch.weight),
              "token_acc": training.weighted_mean(acc, batch.weight)}
