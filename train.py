@@ -171,20 +171,9 @@ def ensure_demos(cfg: RunConfig, log: Log) -> dict:
                                             cfg.data.batch, progress=cfg.progress)
             log("demos", **stats)
             d = dataset.load(cfg.data.root, env.skill_id)
-        demos[sid] = first_episodes(d, want)
+        demos[sid] = dataset.first_episodes(d, want)
     return demos
 
-
-def first_episodes(d, n: int):
-    """The first `n` episodes of a dataset (a larger dataset serves a smaller run)."""
-    if d.num_episodes <= n:
-        return d
-    stop = int(d.episode_start[n])
-    return dataclasses.replace(
-        d, proprio=d.proprio[:stop], objects=d.objects[:stop], mask=d.mask[:stop],
-        action=d.action[:stop], episode_start=d.episode_start[:n],
-        episode_length=d.episode_length[:n], variation=d.variation[:n],
-        instruction=d.instruction[:n])
 
 
 def make_method(name: str, cfg: RunConfig, params, pc, encoder):

@@ -26,7 +26,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from sc_jax import lora as lora_lib
 from sc_jax import policy as policy_lib
@@ -123,13 +122,3 @@ def evaluate(env, params: dict, encoder: text_lib.TextEncoder, key: jax.Array,
                           max_steps or env.max_episode_steps, params=params, context=context,
                           split=split)
 
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score 95% interval of a success rate (SPEC §6)."""
-    if n <= 0:
-        return (float("nan"), float("nan"))
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (float(max(0.0, centre - half)), float(min(1.0, centre + half)))

@@ -74,17 +74,6 @@ def available_skills(demos: str) -> list[str]:
     return out
 
 
-def first_episodes(demos, n: int):
-    """The first `n` episodes of a `Demos` (all of them if it has fewer)."""
-    if demos.num_episodes <= n:
-        return demos
-    rows = int(demos.episode_start[n])  # episodes are stored in order
-    return dataclasses.replace(
-        demos, proprio=demos.proprio[:rows], objects=demos.objects[:rows],
-        mask=demos.mask[:rows], action=demos.action[:rows],
-        episode_start=demos.episode_start[:n], episode_length=demos.episode_length[:n],
-        variation=demos.variation[:n], instruction=demos.instruction[:n])
-
 
 class Oracle:
     """Holds what every skill shares: the base, the text encoder, one compiled epoch."""
@@ -142,8 +131,8 @@ class Oracle:
                                                  templates={"adapters": self.template})
                 return items["adapters"], meta["config"]["record"]
         t0 = time.time()
-        host = training.host_samples([first_episodes(demos, c.train_episodes)], self.encoder,
-                                     self.policy.chunk)
+        host = training.host_samples([dataset.first_episodes(demos, c.train_episodes)],
+                                     self.encoder, self.policy.chunk)
         data = training.to_device(host)
         key = jax.random.fold_in(jax.random.key(c.seed), int(skill[1:]))
         k_init, k_fit = jax.random.split(key)
@@ -209,7 +198,7 @@ class Oracle:
 
 
 def _rates(res, seconds: float) -> dict:
-    from sc_jax.agent import wilson_interval
+    from sc_jax.metrics import wilson_interval
 
     n, k = len(res.success), int(np.sum(res.success))
     return {"success": k / n, "n": n, "ci95": wilson_interval(k, n),

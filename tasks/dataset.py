@@ -23,6 +23,7 @@ leaves the previous dataset intact.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -77,6 +78,20 @@ class Demos:
 
     def obs(self) -> dict[str, np.ndarray]:
         return {"proprio": self.proprio, "objects": self.objects, "mask": self.mask}
+
+
+def first_episodes(demos: Demos, n: int) -> Demos:
+    """The first `n` episodes of `demos` (all of them if it has fewer): a larger dataset serves
+    a smaller run, and gives that run the same episodes a fresh generation would (generation
+    keeps successful episodes in batch order)."""
+    if demos.num_episodes <= n:
+        return demos
+    rows = int(demos.episode_start[n])  # episodes are stored in order
+    return dataclasses.replace(
+        demos, proprio=demos.proprio[:rows], objects=demos.objects[:rows],
+        mask=demos.mask[:rows], action=demos.action[:rows],
+        episode_start=demos.episode_start[:n], episode_length=demos.episode_length[:n],
+        variation=demos.variation[:n], instruction=demos.instruction[:n])
 
 
 def _sha256(path: Path) -> str:

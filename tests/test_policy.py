@@ -350,15 +350,6 @@ def test_agent_context_selects_mixture_weights_and_top1_gates(setup):
     np.testing.assert_allclose(out, ref, rtol=1e-4, atol=1e-4)
 
 
-def test_wilson_interval_by_hand():
-    from sc_jax.agent import wilson_interval
-
-    # p = 0.5, n = 100, z = 1.96: centre 0.5, half-width 1.96·√(0.0025 + 0.96e-4)/1.0384.
-    lo, hi = wilson_interval(50, 100)
-    half = 1.96 * np.sqrt(0.25 / 100 + 1.96**2 / 40000) / (1 + 1.96**2 / 100)
-    np.testing.assert_allclose([lo, hi], [0.5 - half, 0.5 + half], rtol=1e-9)
-    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
-
 
 def test_primitive_instructions_are_disjoint_from_every_skill():
     from tasks import primitives as prim

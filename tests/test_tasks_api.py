@@ -109,6 +109,24 @@ def test_dataset_errors(tmp_path):
         dataset.load(tmp_path, "S5")
 
 
+def test_first_episodes_slices_whole_episodes(tmp_path):
+    lens = np.array([3, 1, 2])  # rows 0-2, 3, 4-5
+    rows = int(lens.sum())
+    arrays = {"proprio": np.arange(rows * obs_lib.PROPRIO_DIM, dtype=float).reshape(rows, -1),
+              "objects": np.zeros((rows, 8, obs_lib.OBJECT_DIM)),
+              "mask": np.zeros((rows, 8)), "action": np.arange(rows * 5.0).reshape(rows, 5)}
+    dataset.write(tmp_path, "S5", arrays, lens, np.array([2, 0, 1]), ["a", "b", "c"], {})
+    d = dataset.load(tmp_path, "S5")
+    two = dataset.first_episodes(d, 2)
+    assert two.num_episodes == 2 and two.num_steps == 4
+    np.testing.assert_array_equal(two.action, arrays["action"][:4])
+    np.testing.assert_array_equal(two.proprio, arrays["proprio"][:4])
+    np.testing.assert_array_equal(two.episode_length, [3, 1])
+    np.testing.assert_array_equal(two.variation, [2, 0])
+    assert two.instruction == ["a", "b"]
+    assert dataset.first_episodes(d, 3) is d and dataset.first_episodes(d, 10) is d
+
+
 def test_sample_episodes_balanced_and_deterministic(env):
     a = tasks.sample_episodes(env, jax.random.key(4), 40, split="test")
     b = tasks.sample_episodes(env, jax.random.key(4), 40, split="test")
