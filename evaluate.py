@@ -3,12 +3,20 @@
     python evaluate.py runs/demo                   # evaluate the run's final knowledge bases
     python evaluate.py runs/demo --episodes 400    # more episodes per skill
     python evaluate.py --compare runs/a runs/b     # several evaluated runs in one table
+    python evaluate.py runs/demo --routing top --skills S17 S18   # TOP at inference only
 
 Every skill runs `--episodes` vmapped episodes (≥ 200 by default; the paper uses 25) with the
 held-out instruction phrasings; the agent sees only the instruction and the observation.
 Writes `<run>/results.json`, `<run>/results.md` (the paper's Tables 1–2: ASR and FR per skill
 S1–S18 and their averages, Wilson 95% intervals, FWT/NBT/AUC when the success matrix was
 recorded, routing accuracy) and `<run>/routing_<method>.png` (the SkSA weight matrix).
+
+`--routing top|paper|official` re-evaluates SkillsCrafter's learned knowledge base with another
+SkSA rule at inference only (`top`: SPEC §5's TOP, ω one-hot at argmax; `paper`/`official`:
+the Eq. 11 variants); the stream is not retrained, so INA's initialisations during training
+stay those of the run's own rule. Such results go to `<run>/eval_<routing>/`, never over the
+run's own `results.json`. (The paper's TOP row is a separately trained model; this isolates
+the inference-time aggregation, which is what S17/S18 depend on.)
 """
 
 from __future__ import annotations
@@ -23,8 +31,13 @@ from sc_jax import runtime
 
 def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = None,
                  replan_every: int | None = None, methods: list[str] | None = None,
-                 progress: bool = True, skills: tuple[str, ...] | None = None) -> dict:
-    """Evaluate the final knowledge base of every method of a run; writes the report."""
+                 progress: bool = True, skills: tuple[str, ...] | None = None,
+                 routing: str | None = None) -> dict:
+    """Evaluate the final knowledge base of every method of a run; writes the report.
+
+    `routing` overrides SkillsCrafter's SkSA rule at inference (see the module docstring);
+    the report then goes to `<run>/eval_<routing>/` and only SkillsCrafter is evaluated.
+    """
     runtime.configure()
     import dataclasses
 
@@ -43,6 +56,16 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
                                 "`python train.py demo --run {run}`")
     progress = json.loads(prog_path.read_text())
     cfg = _config_from(progress["config"], train_mod, tyro, dataclasses)
+    out_dir = run
+    if routing is not None:
+        if routing not in ROUTINGS:
+            raise ValueError(f"routing must be one of {ROUTINGS}, not {routing!r}")
+        sk = cfg.skillscrafter
+        sk = dataclasses.replace(sk, top=True) if routing == "top" else \
+            dataclasses.replace(sk, top=False, weights=routing)
+        cfg = dataclasses.replace(cfg, skillscrafter=sk)
+        methods = ["skillscrafter"]
+        out_dir = run / f"eval_{routing}"
     seed = cfg.seed if seed is None else seed
     replan_every = cfg.replan_every if replan_every is None else replan_every
     params, pc, _ = load_base(cfg.pretrain.out, cfg.pretrain.policy)
@@ -79,10 +102,16 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
             r["transfer"] = metrics.libero_transfer(c)
             r["success_matrix"] = c.tolist()
         results[name] = r
-    js, md = evaluation.write(results, run, learned)
+    if not results:
+        raise ValueError(f"{run} has none of the methods {methods}; it has "
+                         f"{sorted(progress['methods'])}")
+    js, md = evaluation.write(results, out_dir, learned)
     print(md.read_text())
     print(f"[evaluate] wrote {js} and {md}", file=sys.stderr)
     return results
+
+
+ROUTINGS = ("top", "paper", "official")
 
 
 def _config_from(d: dict, train_mod, tyro, dataclasses):
@@ -125,6 +154,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--methods", nargs="+")
     p.add_argument("--skills", nargs="+", help="only these skills (default: all 18)")
     p.add_argument("--compare", nargs="+", metavar="RUN", help="runs to put in one table")
+    p.add_argument("--routing", choices=ROUTINGS,
+                   help="re-evaluate SkillsCrafter with this SkSA rule at inference only "
+                        "(report in RUN/eval_ROUTING/)")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
     if a.compare:
@@ -136,8 +168,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--episodes must be positive")
     try:
         evaluate_run(a.run, episodes=a.episodes, seed=a.seed, methods=a.methods,
-                     progress=not a.quiet, skills=a.skills)
-    except FileNotFoundError as err:
+                     progress=not a.quiet, skills=a.skills, routing=a.routing)
+    except (FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

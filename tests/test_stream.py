@@ -89,6 +89,31 @@ def test_toy_stream_runs_end_to_end(toy):
     assert np.isfinite(ina["nll"])
 
 
+def test_evaluate_with_top_routing_writes_aside(toy, monkeypatch):
+    import evaluate
+
+    cfg, _ = toy
+    run = Path(cfg.run)
+    before = (run / "results.json").read_bytes()
+    made = []
+    real = train_mod.make_method
+
+    def spy(name, c, *args):
+        made.append((name, c.skillscrafter))
+        return real(name, c, *args)
+
+    monkeypatch.setattr(train_mod, "make_method", spy)
+    out = evaluate.evaluate_run(run, episodes=8, skills=("S1",), routing="top",
+                                progress=False)
+    assert set(out) == {"skillscrafter"} and [m[0] for m in made] == ["skillscrafter"]
+    assert made[0][1].top and not cfg.skillscrafter.top  # only the inference rule changed
+    saved = json.loads((run / "eval_top" / "results.json").read_text())
+    w = np.asarray(saved["skillscrafter"]["final"]["S1"]["weights_mean"])
+    assert set(np.unique(w)) <= {0.0, 1.0}  # one-hot per episode
+    assert (run / "results.json").read_bytes() == before
+    with pytest.raises(ValueError, match="routing"):
+        evaluate.evaluate_run(run, episodes=8, skills=("S1",), routing="nearest")
+
 def test_existing_run_needs_resume_or_overwrite(toy):
     cfg, _ = toy
     assert train_mod.train(cfg) == 2  # refuses to clobber
