@@ -68,7 +68,14 @@ class SkillsCrafterConfig:
     # instruction with the embodiment mask concentrates them (0.84).
     embed: str = "bare+embodiment"
     tau: float = 1.0  # τ_g
-    inject_bias: float = 1.0  # initial gate bias towards inject
+    # Initial gate bias towards inject (SPEC is silent on H's init): an untrained gate skips a
+    # layer with probability σ(−inject_bias) under the Gumbel noise, so training starts with
+    # layers randomly switched off. Measured on the demo base (stage 1 alone, 100/50 demos,
+    # 10 epochs, the same 200 held-out episodes; scripts in the closing note of issue 6):
+    # success S1 / S6 / S13 = 26.5 / 52.5 / 18.5% at bias 1, 51 / 54.5 / 20.5% at 3,
+    # – / 58 / 24% at 5, and 62 / 59.5 / 17.5% without GGM. The gates still learn to skip
+    # at 5 (training inject rate 0.81 on S6, 0.78 on S13).
+    inject_bias: float = 5.0
     t_max: int = 16  # size of the padded skill stacks (the stream length)
     # ablations (SPEC §5)
     no_ggm: bool = False  # g ≡ 1
