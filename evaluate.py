@@ -53,9 +53,9 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
     prog_path = run / "progress.json"
     if not prog_path.exists():
         raise FileNotFoundError(f"{run} holds no run (no progress.json); train one with "
-                                "`python train.py demo --run {run}`")
-    progress = json.loads(prog_path.read_text())
-    cfg = _config_from(progress["config"], train_mod, tyro, dataclasses)
+                                f"`python train.py demo --run {run}`")
+    state_all = json.loads(prog_path.read_text())  # (not `progress`: that is the bar flag)
+    cfg = _config_from(state_all["config"], train_mod, tyro, dataclasses)
     out_dir = run
     if routing is not None:
         if routing not in ROUTINGS:
@@ -72,7 +72,7 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
     encoder = TextEncoder(cache_path=cfg.text_cache)
     results = {}
     learned = list(cfg.stream)
-    for name, state in progress["methods"].items():
+    for name, state in state_all["methods"].items():
         if methods and name not in methods:
             continue
         stages = state["stages"]
@@ -104,7 +104,7 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
         results[name] = r
     if not results:
         raise ValueError(f"{run} has none of the methods {methods}; it has "
-                         f"{sorted(progress['methods'])}")
+                         f"{sorted(state_all['methods'])}")
     js, md = evaluation.write(results, out_dir, learned)
     print(md.read_text())
     print(f"[evaluate] wrote {js} and {md}", file=sys.stderr)
