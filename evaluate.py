@@ -28,6 +28,8 @@ from pathlib import Path
 
 from sc_jax import runtime
 
+ROUTINGS = ("top", "paper", "official")  # SkSA rules `--routing` can impose at inference
+
 
 def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = None,
                  replan_every: int | None = None, methods: list[str] | None = None,
@@ -110,8 +112,6 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
     print(f"[evaluate] wrote {js} and {md}", file=sys.stderr)
     return results
 
-
-ROUTINGS = ("top", "paper", "official")
 
 
 def _config_from(d: dict, train_mod, tyro, dataclasses):

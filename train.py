@@ -175,7 +175,6 @@ def ensure_demos(cfg: RunConfig, log: Log) -> dict:
     return demos
 
 
-
 def make_method(name: str, cfg: RunConfig, params, pc, encoder):
     from sc_jax.methods import SeqFT, SkillsCrafter
 

@@ -74,7 +74,6 @@ def available_skills(demos: str) -> list[str]:
     return out
 
 
-
 class Oracle:
     """Holds what every skill shares: the base, the text encoder, one compiled epoch."""
 

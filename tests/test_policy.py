@@ -350,7 +350,6 @@ def test_agent_context_selects_mixture_weights_and_top1_gates(setup):
     np.testing.assert_allclose(out, ref, rtol=1e-4, atol=1e-4)
 
 
-
 def test_primitive_instructions_are_disjoint_from_every_skill():
     from tasks import primitives as prim
 

@@ -109,10 +109,13 @@ def test_evaluate_with_top_routing_writes_aside(toy, monkeypatch):
     assert made[0][1].top and not cfg.skillscrafter.top  # only the inference rule changed
     saved = json.loads((run / "eval_top" / "results.json").read_text())
     w = np.asarray(saved["skillscrafter"]["final"]["S1"]["weights_mean"])
-    assert set(np.unique(w)) <= {0.0, 1.0}  # one-hot per episode
+    # Weights on the simplex's corners. In this toy run that holds under either rule (the
+    # embodiment mask leaves one Franka skill), so the spy above is what checks TOP is used.
+    assert set(np.unique(w)) <= {0.0, 1.0}
     assert (run / "results.json").read_bytes() == before
     with pytest.raises(ValueError, match="routing"):
         evaluate.evaluate_run(run, episodes=8, skills=("S1",), routing="nearest")
+
 
 def test_existing_run_needs_resume_or_overwrite(toy):
     cfg, _ = toy
