@@ -137,11 +137,12 @@ class GateNets:
 Gates = None | jax.Array | GateNets
 
 
-def init_gate_nets(key: jax.Array, config: PolicyConfig, inject_bias: float = 1.0) -> GateNets:
+def init_gate_nets(key: jax.Array, config: PolicyConfig, inject_bias: float) -> GateNets:
     """Fresh H: `w ~ N(0, 1/d)`-scaled small weights and a bias favouring inject.
 
     `inject_bias` > 0 makes an untrained gate inject at evaluation (a tie would skip) and with
     probability σ(inject_bias) under Gumbel noise — the adapter starts switched on, as in LoRA.
+    No default: the method's value is `SkillsCrafterConfig.inject_bias` (measured, see there).
     """
     d, n = config.d_model, config.num_layers
     w = jax.random.normal(key, (n, d, 2)) * (0.1 / math.sqrt(d))

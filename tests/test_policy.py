@@ -105,7 +105,7 @@ def test_gate_nets_read_the_hidden_mean_entering_each_layer(setup):
 def test_noisy_gates_need_a_key_and_are_straight_through(setup):
     params, obs, emb = setup
     ad = _random_adapters(jax.random.key(4), CFG)
-    g = P.init_gate_nets(jax.random.key(5), CFG)
+    g = P.init_gate_nets(jax.random.key(5), CFG, inject_bias=1.0)
     with pytest.raises(ValueError, match="gate_key"):
         P.apply(params, ad, g, obs, emb, config=CFG, gate_noise=True)
 

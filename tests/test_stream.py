@@ -187,6 +187,33 @@ def test_learned_skill_gets_largest_weight(encoder, embed):
         assert (w.argmax(1) == t).all(), f"{sid}: {held_out} routed to {w.argmax(1)}"
 
 
+@pytest.mark.parametrize("rule", ["paper", "official"])
+def test_weights_flag_applies_its_rule(encoder, rule):
+    """`SkillsCrafterConfig.weights` routes by the rule it names (NumPy, SPEC §3 Eq. 9–11)."""
+    m = _routing_method(SkillsCrafterConfig(weights=rule), encoder)
+    env = tasks.make("S17")  # never learned: the weights are spread, so the rules differ
+    q = m.route_embeddings("franka", [p for v in env.variations for p in v.test])
+    got = m.weights(q, "franka")
+    franka = np.array([e.embodiment == "franka" for e in m.kb.entries])
+    sims = np.stack([np.linalg.norm(q @ np.asarray(e.subspace, np.float64), axis=1)
+                     for e in m.kb.entries], 1) / np.linalg.norm(q, axis=1, keepdims=True)
+    s = sims[:, franka]
+    if rule == "paper":
+        w = s ** 5.0 / (s ** 5.0).sum(1, keepdims=True)
+    else:
+        z = (s + 1.0) ** 5.0
+        w = np.exp(z - z.max(1, keepdims=True))
+        w /= w.sum(1, keepdims=True)
+        for row in w:  # the released code's floor: top 0.95, the rest share 0.05
+            if row.max() < 0.85:
+                top = row.argmax()
+                rest = row.sum() - row[top]
+                row *= 0.05 / rest
+                row[top] = 0.95
+    np.testing.assert_allclose(got[:, franka], w, atol=2e-4)
+    assert (got[:, ~franka] == 0).all()
+
+
 def test_top_ablation_is_one_hot(encoder):
     m = _routing_method(SkillsCrafterConfig(top=True), encoder)
     env = tasks.make("S17")

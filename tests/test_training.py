@@ -190,7 +190,7 @@ def test_padding_does_not_change_the_evaluated_loss():
 def test_checkpoint_round_trip_restores_identical_outputs(tmp_path):
     params = P.init_params(jax.random.key(0), CFG)
     ad = jax.tree.map(lambda x: x + 0.1, P.init_adapters(jax.random.key(1), CFG))
-    gates = P.init_gate_nets(jax.random.key(2), CFG)
+    gates = P.init_gate_nets(jax.random.key(2), CFG, inject_bias=1.0)
     obs = {"proprio": jnp.ones(obs_lib.PROPRIO_DIM),
            "objects": jnp.ones((8, obs_lib.OBJECT_DIM)) * 0.1,
            "mask": jnp.array([1.0, 1, 0, 0, 0, 0, 0, 0])}

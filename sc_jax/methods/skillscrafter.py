@@ -60,7 +60,15 @@ class SkillsCrafterConfig:
     rtol: float = 1e-6
     subspace_mode: str = "rank"  # rank | energy (the authors' released code)
     energy: float = 0.9
-    weights: str = "paper"  # SkSA variant: paper (Eq. 11) | official (released code)
+    # SkSA variant: "paper" (Eq. 11, Sm^γ normalised) | "official" (the authors' released code:
+    # softmax((Sm + 1)^γ), with the top floor when routing over all skills). Departure: the
+    # default is "official". Measured on the demo run (seed 0, one knowledge base learned
+    # with "paper", re-evaluated at inference with `evaluate.py --routing`, 200 held-out
+    # episodes per skill): mean ASR S1–S16 7.9% with "paper" (weight on the true skill
+    # 0.73–0.95; the rest mixes other skills' adapters in), 14.6% with "official" and 14.7%
+    # with TOP; S18 2.0% / 0% / 0%. Eq. 11 with MiniLM's similarities spreads the weights
+    # over the learned skills of a robot, and that mixture is what forgot.
+    weights: str = "official"
     top_floor: float = 0.85  # official variant, when routing over all skills
     # Routing embeddings, see the module docstring. Measured (benchmarks/routing.py, 96
     # held-out phrasings of S1–S16, paper weights): all three route 100% correctly, but the
@@ -71,7 +79,7 @@ class SkillsCrafterConfig:
     # Initial gate bias towards inject (SPEC is silent on H's init): an untrained gate skips a
     # layer with probability σ(−inject_bias) under the Gumbel noise, so training starts with
     # layers randomly switched off. Measured on the demo base (stage 1 alone, 100/50 demos,
-    # 10 epochs, the same 200 held-out episodes; scripts in the closing note of issue 6):
+    # 10 epochs, the same 200 held-out episodes; `benchmarks/stage_variants.py`):
     # success S1 / S6 / S13 = 26.5 / 52.5 / 18.5% at bias 1, 51 / 54.5 / 20.5% at 3,
     # – / 58 / 24% at 5, and 62 / 59.5 / 17.5% without GGM. The gates still learn to skip
     # at 5 (training inject rate 0.81 on S6, 0.78 on S13).

@@ -1,0 +1,106 @@
+"""One skill learned alone as stage 1 of a run, under SkillsCrafter config variants.
+
+    python benchmarks/stage_variants.py runs/demo --skill S1 \
+        --variant inject_bias=1 --variant inject_bias=5 --variant no_ggm=true
+
+Isolates what a `SkillsCrafterConfig` field does to a single skill's success, without the
+stream around it (no earlier skills: no INA, no SOT, routing weight 1). Each variant trains
+the skill with the run's own configuration (base, demonstrations, training settings, seed and
+stage-1 key of `train.py`) with the given fields replaced, and is evaluated closed-loop on
+exactly the episodes of that run's SR_gt for the skill. Prints one JSON object per variant:
+success, its Wilson 95% interval, the last epoch's NLL and training inject rate, seconds.
+This is how `SkillsCrafterConfig.inject_bias` was chosen (see its comment).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def parse_variant(text: str, fields: dict) -> dict:
+    """`name=value[,name=value]` → field overrides, typed like the config's defaults."""
+    out = {}
+    for part in filter(None, text.split(",")):
+        name, sep, value = part.partition("=")
+        if not sep or name not in fields:
+            raise SystemExit(f"error: bad variant {part!r}; fields: {', '.join(sorted(fields))}")
+        kind = type(fields[name])
+        if kind is bool:
+            if value.lower() not in ("true", "false", "1", "0"):
+                raise SystemExit(f"error: {name} takes true/false, got {value!r}")
+            out[name] = value.lower() in ("true", "1")
+        else:
+            out[name] = kind(value)
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run", help="a run directory written by train.py (its progress.json)")
+    p.add_argument("--skill", default="S1")
+    p.add_argument("--variant", action="append", default=[],
+                   help="field overrides, e.g. inject_bias=3 or no_ggm=true (repeatable; "
+                        "none: the run's own configuration)")
+    args = p.parse_args(argv)
+
+    from sc_jax import runtime
+
+    runtime.configure()
+    import jax
+    import tyro
+
+    import evaluate
+    import tasks
+    import train as train_mod
+    from sc_jax import metrics
+    from sc_jax.methods import base
+    from sc_jax.methods.skillscrafter import SkillsCrafter
+    from sc_jax.text import TextEncoder
+
+    prog = Path(args.run) / "progress.json"
+    if not prog.exists():
+        raise SystemExit(f"error: {prog} not found (a run directory written by train.py)")
+    cfg = evaluate._config_from(json.loads(prog.read_text())["config"], train_mod, tyro,
+                                dataclasses)
+    tasks.make(args.skill)  # unknown skill → a clear error before any work
+    cfg = dataclasses.replace(cfg, stream=(args.skill,))
+    params, pc = train_mod.ensure_base(cfg, lambda *a, **k: None)
+    encoder = TextEncoder(cache_path=cfg.text_cache)
+    demos = train_mod.ensure_demos(cfg, lambda *a, **k: None)
+    env = tasks.make(args.skill)
+    data = base.stage_data(env, demos[args.skill], encoder, pc)
+    methods = list(cfg.methods)
+    m_index = methods.index("skillscrafter") if "skillscrafter" in methods else 0
+    # train.py's keys for stage 1 of SkillsCrafter and for this skill's SR_gt episodes.
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.seed), m_index), 0)
+    ev_key = jax.random.fold_in(jax.random.key(cfg.seed + 1), int(args.skill[1:]))
+    fields = {f.name: getattr(cfg.skillscrafter, f.name)
+              for f in dataclasses.fields(cfg.skillscrafter)}
+    for text in args.variant or [""]:
+        over = parse_variant(text, fields)
+        method = SkillsCrafter(dataclasses.replace(cfg.skillscrafter, **over), pc, params,
+                               cfg.train, encoder)
+        t0 = time.perf_counter()
+        meta = method.learn(0, data, key)
+        res, _ = base.evaluate(env, method, ev_key, cfg.episodes, config=pc,
+                               replan_every=cfg.replan_every, upto=1)
+        k = int(res.success.sum())
+        print(json.dumps({"variant": over, "skill": args.skill, "episodes": cfg.episodes,
+                          "success": k / cfg.episodes,
+                          "ci95": metrics.wilson_interval(k, cfg.episodes),
+                          "nll": meta["train"].get("nll"),
+                          "inject_rate": meta["train"].get("inject_rate"),
+                          "seconds": round(time.perf_counter() - t0, 1)}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
