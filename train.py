@@ -249,6 +249,7 @@ def run_stream(cfg: RunConfig, name: str, method, demos: dict, pc, encoder, run:
         done.append(rec)
         write_json_atomic(run / "progress.json", progress)
         log("stage", method=name, **rec)
+        runtime.relieve_map_pressure(where=f"after {name} stage {t + 1}")
         print(f"[{name}] {t + 1:2d}/{len(cfg.stream)} {sid}: SR_gt {rec['sr_gt']:.2f} "
               f"(train {train_s:.0f}s, stage {rec['seconds']:.0f}s)"
               + (f"  open-world {rec['open_world']}" if "open_world" in rec else ""),
@@ -299,6 +300,9 @@ def train(cfg: RunConfig) -> int:
 
     params, pc = ensure_base(cfg, log)
     demos = ensure_demos(cfg, log)
+    # The programs that generated demonstrations and pretrained the base are not used again;
+    # each holds ~1000 memory maps against the kernel's cap (see `sc_jax.runtime`).
+    runtime.release_compiled()
     encoder = TextEncoder(cache_path=cfg.text_cache)
     for name in cfg.methods:
         method = make_method(name, cfg, params, pc, encoder)

@@ -19,6 +19,7 @@ import numpy as np
 
 from sc_jax import metrics as M
 from sc_jax import policy as policy_lib
+from sc_jax import runtime
 from sc_jax.methods import base
 
 SKILL_ORDER = tuple(f"S{i}" for i in range(1, 19))
@@ -51,6 +52,7 @@ def evaluate_method(method, config: policy_lib.PolicyConfig, episodes: int, seed
                     "top_skill": np.asarray(ctx["skill"]).tolist(),
                     "seconds": round(time.perf_counter() - t0, 2)}
         bar.set_postfix(skill=sid, success=f"{k / episodes:.2f}")
+        runtime.relieve_map_pressure(where=f"after evaluating {sid}")
     return out
 
 

@@ -282,6 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({"skill": s, **{k: r[k]["success"] for k in ("expert", "base",
                                                                        "oracle")},
                           "lora_seconds": r["config"]["adapter"]["seconds"]}), flush=True)
+        runtime.relieve_map_pressure(where=f"after {s}")
     print(write_report(cfg, oracle.base_id))
     return 0
 

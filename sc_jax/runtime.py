@@ -9,6 +9,15 @@ Flags, with the measurements behind them (`../shared/MJX_NOTES.md`):
   compiles to exponentially slow code (a 7-hinge chain: 510 ms vs 1.6 ms per step).
 - `--xla_force_host_platform_device_count=2`: one XLA CPU device keeps ~1.4 of the 2 cores
   busy; sharding the env batch over two host devices doubled MJX throughput.
+
+Memory maps: every compiled XLA CPU program keeps its machine code in its own memory
+mappings, ~1000 of them for one MJX policy rollout (measured: +1084 maps for the S6 rollout;
+`--xla_cpu_parallel_codegen_split_count=1` only brought it to 953). Linux caps a process at
+`vm.max_map_count` (65530 by default), and past it LLVM fails with "Cannot allocate memory"
+while RAM is free: `make demo` died so at stage 14 of the stream, with 7.7 GB resident on a
+24 GB machine. `relieve_map_pressure()` drops every compiled program when the process nears
+the cap (they come back from the persistent cache, ~11 s for that rollout instead of 35 s),
+and the long entry points call it between stages and skills.
 """
 
 from __future__ import annotations
@@ -58,6 +67,53 @@ def configure(host_devices: int = 2, cache_dir: str | Path | None = DEFAULT_CACH
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     _configured = True
+
+
+def map_count() -> int | None:
+    """Memory mappings of this process (None where `/proc` does not exist)."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return None
+
+
+def max_map_count() -> int | None:
+    """The kernel's per-process mapping cap `vm.max_map_count` (None if unknown)."""
+    try:
+        return int(Path("/proc/sys/vm/max_map_count").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def release_compiled() -> None:
+    """Drop every compiled program and trace of this process (`jax.clear_caches`).
+
+    Jitted functions stay usable: their next call traces again and loads the executable from
+    the persistent compilation cache (or compiles it), which costs time, not correctness.
+    """
+    import gc
+
+    import jax
+
+    jax.clear_caches()
+    gc.collect()
+
+
+def relieve_map_pressure(threshold: float = 0.5, where: str = "") -> bool:
+    """`release_compiled()` if the mappings exceed `threshold` × `vm.max_map_count`.
+
+    Returns whether it released. A no-op where the counts are unknown (not Linux).
+    """
+    n, cap = map_count(), max_map_count()
+    if n is None or cap is None or n <= threshold * cap:
+        return False
+    release_compiled()
+    after = map_count()
+    print(f"[runtime] {n} memory maps of the {cap} the kernel allows (vm.max_map_count)"
+          f"{' ' + where if where else ''}: dropped the compiled programs ({after} left); "
+          "they reload from the compilation cache", file=sys.stderr, flush=True)
+    return True
 
 
 def _backend_initialised() -> bool:

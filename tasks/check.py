@@ -82,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{r['skill']:<5} {r['name']:<16} {r['expert']:7.3f} {r['zero']:6.3f} "
                   f"{r['random']:7.3f} {r['wrong_variation']:6.3f} "
                   f"{ln if ln is None else round(ln):>5} {r['seconds']:6.1f}", flush=True)
+        runtime.relieve_map_pressure(where=f"after {s}")
     return 0
 
 

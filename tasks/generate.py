@@ -121,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         stats = generate_skill(s, args.episodes, args.out, args.seed, args.batch,
                                progress=not args.quiet)
         print(json.dumps(stats))
+        runtime.relieve_map_pressure(where=f"after {s}")
     print(json.dumps({"total_seconds": round(time.time() - t0, 1), "skills": len(skills)}))
     return 0
 

@@ -1,0 +1,67 @@
+"""`sc_jax.runtime`: the memory-map guard that keeps long runs under `vm.max_map_count`."""
+
+import mmap
+import sys
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from sc_jax import runtime
+
+linux = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="needs /proc")
+
+
+@linux
+def test_map_count_sees_a_new_mapping():
+    before = runtime.map_count()
+    # Two guard-separated anonymous maps of different protection cannot be merged by the
+    # kernel with their neighbours, so the count must grow.
+    m = mmap.mmap(-1, 64 * mmap.PAGESIZE)
+    keep = mmap.mmap(-1, 64 * mmap.PAGESIZE, prot=mmap.PROT_READ)
+    try:
+        assert runtime.map_count() >= before + 1
+    finally:
+        m.close()
+        keep.close()
+    cap = runtime.max_map_count()
+    with open("/proc/sys/vm/max_map_count") as f:
+        assert cap == int(f.read())
+
+
+def _traced_function():
+    traces = []
+
+    @jax.jit
+    def f(x):
+        traces.append(1)
+        return x * 2.0
+
+    return f, traces
+
+
+@linux
+def test_relieve_map_pressure_drops_compiled_programs_only_above_threshold(monkeypatch, capsys):
+    f, traces = _traced_function()
+    x = jnp.ones(3)
+    f(x)
+    f(x)
+    assert len(traces) == 1
+    monkeypatch.setattr(runtime, "max_map_count", lambda: 10**12)  # far below the cap
+    assert runtime.relieve_map_pressure(0.5) is False
+    f(x)
+    assert len(traces) == 1  # still compiled
+    monkeypatch.setattr(runtime, "max_map_count", lambda: 2)  # far above the cap
+    assert runtime.relieve_map_pressure(0.5, where="in the test") is True
+    assert "vm.max_map_count" in capsys.readouterr().err
+    assert float(f(x)[0]) == 2.0  # still usable, and traced again
+    assert len(traces) == 2
+
+
+def test_relieve_map_pressure_is_a_no_op_when_counts_are_unknown(monkeypatch):
+    f, traces = _traced_function()
+    f(jnp.ones(2))
+    monkeypatch.setattr(runtime, "map_count", lambda: None)
+    assert runtime.relieve_map_pressure(0.0) is False
+    f(jnp.ones(2))
+    assert len(traces) == 1
