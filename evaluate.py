@@ -113,7 +113,6 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
     return results
 
 
-
 def _config_from(d: dict, train_mod, tyro, dataclasses):
     """Rebuild the run's `RunConfig` from its stored dict."""
     from sc_jax.methods.skillscrafter import SkillsCrafterConfig

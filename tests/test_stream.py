@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_subspace import _np_weights  # the NumPy Eq. 11 reference
 
 import tasks
 import train as train_mod
@@ -198,12 +199,8 @@ def test_weights_flag_applies_its_rule(encoder, rule):
     sims = np.stack([np.linalg.norm(q @ np.asarray(e.subspace, np.float64), axis=1)
                      for e in m.kb.entries], 1) / np.linalg.norm(q, axis=1, keepdims=True)
     s = sims[:, franka]
-    if rule == "paper":
-        w = s ** 5.0 / (s ** 5.0).sum(1, keepdims=True)
-    else:
-        z = (s + 1.0) ** 5.0
-        w = np.exp(z - z.max(1, keepdims=True))
-        w /= w.sum(1, keepdims=True)
+    w = np.stack([_np_weights(row, 5.0, rule) for row in s])
+    if rule == "official":
         for row in w:  # the released code's floor: top 0.95, the rest share 0.05
             if row.max() < 0.85:
                 top = row.argmax()
