@@ -1,16 +1,20 @@
 """The per-skill oracle (an upper bound, SPEC §8) and its report: `python -m sc_jax.oracle`.
 
-    python -m sc_jax.oracle [--skills S1 S13 ...] [--base runs/base] [--episodes 200]
+    python -m sc_jax.oracle [--skills S1 S13 ...] [--base runs/base] [--seeds 0 1 2]
 
-For each skill (default: every registered skill that has demonstrations in `demos`): a fresh
-rank-8 LoRA on the frozen base, trained on that skill's demonstrations with its identity
+For each skill (default: every registered skill that has demonstrations in `demos`, S17 and
+S18 included) and each seed: a fresh rank-8 LoRA on the frozen base, trained on that skill's
+first `train_episodes` demonstrations (`real_train_episodes` for a UR5 skill) with its identity
 known (`bc_loss`, Adam), then closed-loop success over `episodes` vectorised episodes with
 held-out instruction phrasings — for the scripted expert, the base zero-shot (zero adapters:
-exactly the base, same compiled rollout) and the oracle, on the same episodes. Trained
-adapters (`<out>/<skill>/adapter`, an Orbax checkpoint) and evaluations
-(`<out>/<skill>/eval.json`) are cached and reused while their configuration (base checkpoint,
-data, training, evaluation settings) is unchanged, so the command is rerunnable per skill; the
-report (`reports/oracle.md`) is rebuilt from every cached evaluation of the current base.
+exactly the base, same compiled rollout) and the oracle, on the same episodes. The seed draws
+the LoRA's init and minibatch order and the evaluation episodes. Trained adapters
+(`<out>/seed<k>/<skill>/adapter`, an Orbax checkpoint) and evaluations
+(`<out>/seed<k>/<skill>/eval.json`) are cached and reused while their configuration (base
+checkpoint, data, training, evaluation settings) is unchanged, so the command is rerunnable;
+the report (`reports/oracle.md`) is rebuilt from the cached evaluations of the current base and
+the requested seeds: per skill the mean over seeds, the per-seed oracle successes and a Wilson
+interval over the pooled episodes; the S1–S16 means per seed and their spread.
 """
 
 from __future__ import annotations
@@ -37,7 +41,8 @@ class OracleConfig:
     demos: str = "data/demos"
     out: str = "runs/oracle"
     report: str = "reports/oracle.md"
-    train_episodes: int = 200  # demonstrations used per skill (the first ones)
+    train_episodes: int = 200  # demonstrations used per Franka skill (the first ones)
+    real_train_episodes: int | None = None  # per UR5 skill; None: `train_episodes`
     epochs: int = 30  # measured: 4 epochs at batch 128 (~100 steps) leave the LoRA far from fit
     lr: float = 1e-3
     batch_size: int = 32
@@ -45,7 +50,7 @@ class OracleConfig:
     episodes: int = 200  # evaluation episodes per policy
     replan_every: int = 1  # receding horizon (see reports/oracle.md for the measurement)
     split: str = "test"
-    seed: int = 0
+    seeds: tuple[int, ...] = (0,)  # one oracle per seed; the report gives mean and spread
     retrain: bool = False
     reevaluate: bool = False
     text_cache: str = "data/text_cache.npz"
@@ -54,6 +59,20 @@ class OracleConfig:
 
 def _fingerprint(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+def skill_dir(out: str | Path, seed: int, skill: str) -> Path:
+    """Where one seed's oracle of one skill is cached."""
+    return Path(out) / f"seed{seed}" / skill
+
+
+def train_episodes(cfg: OracleConfig, skill: str) -> int:
+    """Demonstrations the oracle of `skill` trains on (by embodiment)."""
+    import tasks
+
+    if tasks.info(skill).embodiment == "ur5" and cfg.real_train_episodes is not None:
+        return cfg.real_train_episodes
+    return cfg.train_episodes
 
 
 def available_skills(demos: str) -> list[str]:
@@ -97,15 +116,16 @@ class Oracle:
             lambda: policy_lib.init_adapters(jax.random.key(0), self.policy, cfg.rank))
 
     # ----- training -----------------------------------------------------------------------
-    def adapter_config(self, demos) -> dict:
+    def adapter_config(self, demos, seed: int) -> dict:
         c = self.cfg
+        n = min(train_episodes(c, demos.skill_id), demos.num_episodes)
         return {"base": self.base_id, "policy": dataclasses.asdict(self.policy),
                 "data": {"skill": demos.skill_id, "sha256": demos.meta["sha256"],
-                         "episodes": min(c.train_episodes, demos.num_episodes)},
+                         "episodes": n},
                 "train": {"epochs": c.epochs, "lr": c.lr, "batch_size": c.batch_size,
-                          "rank": c.rank, "seed": c.seed}}
+                          "rank": c.rank, "seed": seed}}
 
-    def adapter(self, skill: str) -> tuple[object, dict]:
+    def adapter(self, skill: str, seed: int) -> tuple[object, dict]:
         """The skill's trained adapters (cached) and their training record."""
         import jax
 
@@ -119,9 +139,9 @@ class Oracle:
         except dataset.DatasetError as err:
             raise dataset.DatasetError(
                 f"{err}\n  generate it with: python -m tasks.generate --skill {skill} "
-                f"--episodes {c.train_episodes} --out {c.demos}") from None
-        config = self.adapter_config(demos)
-        path = Path(c.out) / skill / "adapter"
+                f"--episodes {train_episodes(c, skill)} --out {c.demos}") from None
+        config = self.adapter_config(demos, seed)
+        path = skill_dir(c.out, seed, skill) / "adapter"
         if checkpoint.exists(path) and not c.retrain:
             meta = checkpoint.load_config(path, KIND)
             if not checkpoint.config_mismatch(
@@ -130,10 +150,11 @@ class Oracle:
                                                  templates={"adapters": self.template})
                 return items["adapters"], meta["config"]["record"]
         t0 = time.time()
-        host = training.host_samples([dataset.first_episodes(demos, c.train_episodes)],
+        n = config["data"]["episodes"]
+        host = training.host_samples([dataset.first_episodes(demos, n)],
                                      self.encoder, self.policy.chunk)
         data = training.to_device(host)
-        key = jax.random.fold_in(jax.random.key(c.seed), int(skill[1:]))
+        key = jax.random.fold_in(jax.random.key(seed), int(skill[1:]))
         k_init, k_fit = jax.random.split(key)
         adapters = policy_lib.init_adapters(k_init, self.policy, c.rank)
         state = training.init_state(adapters, self.opt)
@@ -148,12 +169,12 @@ class Oracle:
         return state.trainable, record
 
     # ----- evaluation ---------------------------------------------------------------------
-    def eval_config(self) -> dict:
+    def eval_config(self, seed: int) -> dict:
         c = self.cfg
         return {"base": self.base_id, "episodes": c.episodes, "replan_every": c.replan_every,
-                "split": c.split, "seed": c.seed}
+                "split": c.split, "seed": seed}
 
-    def evaluate(self, skill: str) -> dict:
+    def evaluate(self, skill: str, seed: int) -> dict:
         """Expert, base and oracle success on the same episodes (cached in eval.json)."""
         import jax
         import jax.numpy as jnp
@@ -163,15 +184,15 @@ class Oracle:
         from tasks import runner
 
         c = self.cfg
-        path = Path(c.out) / skill / "eval.json"
-        adapters, record = self.adapter(skill)
-        config = {**self.eval_config(), "adapter": record}
+        path = skill_dir(c.out, seed, skill) / "eval.json"
+        adapters, record = self.adapter(skill, seed)
+        config = {**self.eval_config(seed), "adapter": record}
         if path.exists() and not c.reevaluate:
             cached = json.loads(path.read_text())
             if cached.get("config") == config:
                 return cached
         env = tasks.make(skill)
-        key = jax.random.fold_in(jax.random.key(c.seed + 1), int(skill[1:]))
+        key = jax.random.fold_in(jax.random.key(seed + 1), int(skill[1:]))
         episodes = runner.sample_episodes(env, key, c.episodes, c.split)
         t0 = time.time()
         ctx = {"variation": jnp.asarray(episodes.variation),
@@ -205,52 +226,116 @@ def _rates(res, seconds: float) -> dict:
             "seconds": round(seconds, 1)}
 
 
-def write_report(cfg: OracleConfig, base_id: str) -> str:
-    """`reports/oracle.md` from every cached evaluation of the current base."""
+def collect(cfg: OracleConfig, base_id: str) -> dict[str, list[dict]]:
+    """Cached evaluations of the current base per skill, one per requested seed found."""
     import tasks
 
-    rows = []
+    rows = {}
     for s in tasks.SKILLS:
-        p = Path(cfg.out) / s.skill_id / "eval.json"
-        if p.exists():
-            r = json.loads(p.read_text())
-            if r["config"]["base"] == base_id:
-                rows.append(r)
+        found = []
+        for seed in cfg.seeds:
+            p = skill_dir(cfg.out, seed, s.skill_id) / "eval.json"
+            if p.exists():
+                r = json.loads(p.read_text())
+                if r["config"]["base"] == base_id:
+                    found.append(r)
+        if found:
+            rows[s.skill_id] = found
+    return rows
+
+
+def summarize(rows: dict[str, list[dict]], seeds: tuple[int, ...]) -> dict:
+    """Per-skill means over seeds, pooled Wilson intervals and the S1–S16 means per seed.
+
+    A skill's `oracle` is the mean of its per-seed success rates, its `ci95` the Wilson interval
+    of all its oracle episodes pooled. `stream_by_seed[k]` is seed k's mean over the stream
+    skills, given only where seed k has every stream skill that any seed has; `stream` holds
+    the means over the stream skills of the per-skill means, and `stream_sd` the sample
+    standard deviation of the complete per-seed means (None below two).
+    """
+    from sc_jax.metrics import wilson_interval
+
+    per_skill = {}
+    for sid, found in rows.items():
+        k = sum(int(round(r["oracle"]["success"] * r["oracle"]["n"])) for r in found)
+        n = sum(r["oracle"]["n"] for r in found)
+        per_skill[sid] = {
+            "role": found[0]["role"],
+            "seeds": [r["config"]["seed"] for r in found],
+            "oracle_by_seed": [r["oracle"]["success"] for r in found],
+            **{m: float(np.mean([r[m]["success"] for r in found]))
+               for m in ("expert", "base", "oracle")},
+            "ci95": wilson_interval(k, n), "episodes": n,
+            "samples": found[0]["config"]["adapter"]["samples"],
+            "train_seconds": float(np.median([r["config"]["adapter"]["seconds"]
+                                              for r in found])),
+        }
+    stream = [s for s, r in per_skill.items() if r["role"] == "train"]
+    by_seed = {}
+    for seed in seeds:
+        vals = [dict(zip(per_skill[s]["seeds"], per_skill[s]["oracle_by_seed"],
+                         strict=True)).get(seed) for s in stream]
+        if stream and all(v is not None for v in vals):
+            by_seed[seed] = float(np.mean(vals))
+    means = {m: float(np.mean([per_skill[s][m] for s in stream])) if stream else None
+             for m in ("expert", "base", "oracle")}
+    sd = float(np.std(list(by_seed.values()), ddof=1)) if len(by_seed) > 1 else None
+    return {"per_skill": per_skill, "stream_skills": stream, "stream": means,
+            "stream_by_seed": by_seed, "stream_sd": sd}
+
+
+def write_report(cfg: OracleConfig, base_id: str) -> str:
+    """`reports/oracle.md` from the cached evaluations of the current base and seeds."""
+    import tasks
+
+    rows = collect(cfg, base_id)
+    summ = summarize(rows, cfg.seeds)
     pct = lambda x: f"{100 * x:.1f}"  # noqa: E731
-    ci = lambda r: f"{pct(r['ci95'][0])}–{pct(r['ci95'][1])}"  # noqa: E731
+    real = cfg.train_episodes if cfg.real_train_episodes is None else cfg.real_train_episodes
     lines = [
         "# Per-skill oracle: expert, base zero-shot and a per-skill LoRA on the frozen base",
         "",
-        f"Generated by `python -m sc_jax.oracle` (base `{cfg.base}`, id `{base_id}`). Success "
-        "rates in % over vectorised episodes with held-out instruction phrasings "
-        "(`split=test`), the same episodes for all three policies; 95% Wilson intervals. "
-        "Oracle: a fresh rank-8 LoRA per skill trained on that skill's demonstrations "
-        "with its identity known; train s = LoRA training wall time (data to device, compile "
-        "if not cached, epochs). Timings on 2 shared CPU cores are noisy.",
+        f"Generated by `python -m sc_jax.oracle` (base `{cfg.base}`, id `{base_id}`; seeds "
+        f"{', '.join(map(str, cfg.seeds))}; the first {cfg.train_episodes} demonstrations per "
+        f"Franka skill and {real} per UR5 skill from `{cfg.demos}`, {cfg.epochs} epochs, "
+        f"lr {cfg.lr:g}, batch {cfg.batch_size}, rank {cfg.rank}). Success rates in % over "
+        "vectorised episodes with held-out instruction phrasings (`split=test`), the same "
+        "episodes for all three policies within a seed; each seed draws its own LoRA init, "
+        "minibatch order and evaluation episodes. Expert, base and oracle: means over the "
+        "seeds; per seed: each seed's oracle; 95% CI: Wilson interval over the pooled oracle "
+        "episodes. Oracle: a fresh rank-8 LoRA per skill trained on that skill's "
+        "demonstrations with its identity known; train s = median LoRA training wall time "
+        "(data to device, compile if not cached, epochs). Timings on 2 shared CPU cores are "
+        "noisy. S17 and S18 (role `test`) are never trained in the stream; their oracle rows "
+        "are for reference and are not in the S1–S16 mean.",
         "",
-        "| skill | name | arm | episodes | expert | base | oracle | oracle 95% CI | "
-        "oracle/expert | LoRA samples | train s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| skill | name | arm | role | episodes | expert | base | oracle | per seed | "
+        "oracle 95% CI | oracle/expert | LoRA samples | train s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in rows:
-        ratio = r["oracle"]["success"] / r["expert"]["success"] if r["expert"]["success"] else 0
-        rec = r["config"]["adapter"]
+    for sid, r in summ["per_skill"].items():
+        info = tasks.info(sid)
+        ratio = r["oracle"] / r["expert"] if r["expert"] else 0.0
         lines.append(
-            f"| {r['skill']} | {r['name']} | {r['embodiment']} | {r['expert']['n']} | "
-            f"{pct(r['expert']['success'])} | {pct(r['base']['success'])} | "
-            f"{pct(r['oracle']['success'])} | {ci(r['oracle'])} | {ratio:.2f} | "
-            f"{rec['samples']} | {rec['seconds']} |")
-    stream = [r for r in rows if r["role"] == "train"]
+            f"| {sid} | {info.name} | {info.embodiment} | {r['role']} | {r['episodes']} | "
+            f"{pct(r['expert'])} | {pct(r['base'])} | {pct(r['oracle'])} | "
+            f"{' / '.join(pct(v) for v in r['oracle_by_seed'])} | "
+            f"{pct(r['ci95'][0])}–{pct(r['ci95'][1])} | {ratio:.2f} | {r['samples']} | "
+            f"{r['train_seconds']:.1f} |")
+    m, stream = summ["stream"], summ["stream_skills"]
     if stream:
-        m = {k: float(np.mean([r[k]["success"] for r in stream]))
-             for k in ("expert", "base", "oracle")}
         ratio = m["oracle"] / m["expert"] if m["expert"] else 0.0
         ok = "met" if ratio >= 0.8 else "NOT met"
-        ids = ", ".join(r["skill"] for r in stream)
-        lines += ["", f"Mean over the stream skills evaluated ({len(stream)} of S1–S16: {ids}): "
-                  f"expert {pct(m['expert'])}, base {pct(m['base'])}, oracle {pct(m['oracle'])}"
-                  f"; oracle/expert = {ratio:.2f} (target ≥ 0.80: {ok})."]
-    missing = [s.skill_id for s in tasks.SKILLS if s.skill_id not in {r["skill"] for r in rows}]
+        lines += ["", f"Mean over the stream skills evaluated ({len(stream)} of S1–S16: "
+                  f"{', '.join(stream)}): expert {pct(m['expert'])}, base {pct(m['base'])}, "
+                  f"oracle {pct(m['oracle'])}; oracle/expert = {ratio:.2f} "
+                  f"(target ≥ 0.80: {ok})."]
+        if summ["stream_by_seed"]:
+            per = ", ".join(f"seed {k}: {pct(v)}" for k, v in summ["stream_by_seed"].items())
+            sd = summ["stream_sd"]
+            lines += ["", f"Oracle mean over those skills per seed: {per}"
+                      + (f" (sample s.d. {pct(sd)} points)." if sd is not None else ".")]
+    missing = [s.skill_id for s in tasks.SKILLS if s.skill_id not in summ["per_skill"]]
     if missing:
         lines += ["", f"Not evaluated yet (no demonstrations or no environment): "
                   f"{', '.join(missing)}."]
@@ -277,12 +362,16 @@ def main(argv: list[str] | None = None) -> int:
     except KeyError as err:
         print(f"error: {err.args[0]}", file=sys.stderr)
         return 2
-    for s in skills:
-        r = oracle.evaluate(s)
-        print(json.dumps({"skill": s, **{k: r[k]["success"] for k in ("expert", "base",
-                                                                       "oracle")},
-                          "lora_seconds": r["config"]["adapter"]["seconds"]}), flush=True)
-        runtime.relieve_map_pressure(where=f"after {s}")
+    if not cfg.seeds:
+        print("error: --seeds needs at least one seed", file=sys.stderr)
+        return 2
+    for seed in cfg.seeds:
+        for s in skills:
+            r = oracle.evaluate(s, seed)
+            print(json.dumps({"skill": s, "seed": seed,
+                              **{k: r[k]["success"] for k in ("expert", "base", "oracle")},
+                              "lora_seconds": r["config"]["adapter"]["seconds"]}), flush=True)
+            runtime.relieve_map_pressure(where=f"after {s}, seed {seed}")
     print(write_report(cfg, oracle.base_id))
     return 0
 
