@@ -44,7 +44,6 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
     import dataclasses
 
     import numpy as np
-    import tyro
 
     import train as train_mod
     from sc_jax import evaluation, metrics
@@ -52,12 +51,7 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
     from sc_jax.text import TextEncoder
 
     run = Path(run)
-    prog_path = run / "progress.json"
-    if not prog_path.exists():
-        raise FileNotFoundError(f"{run} holds no run (no progress.json); train one with "
-                                f"`python train.py demo --run {run}`")
-    state_all = json.loads(prog_path.read_text())  # (not `progress`: that is the bar flag)
-    cfg = _config_from(state_all["config"], train_mod, tyro, dataclasses)
+    cfg, state_all = train_mod.load_run(run)  # (not `progress`: that is the bar flag)
     out_dir = run
     if routing is not None:
         if routing not in ROUTINGS:
@@ -111,23 +105,6 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
     print(md.read_text())
     print(f"[evaluate] wrote {js} and {md}", file=sys.stderr)
     return results
-
-
-def _config_from(d: dict, train_mod, tyro, dataclasses):
-    """Rebuild the run's `RunConfig` from its stored dict."""
-    from sc_jax.methods.skillscrafter import SkillsCrafterConfig
-    from sc_jax.policy import PolicyConfig
-    from sc_jax.pretrain import PretrainConfig
-    from sc_jax.training import TrainConfig
-
-    pre = dict(d["pretrain"])
-    pre["policy"] = PolicyConfig(**pre["policy"])
-    return train_mod.RunConfig(**{
-        **d, "stream": tuple(d["stream"]), "methods": tuple(d["methods"]),
-        "data": train_mod.DataConfig(**d["data"]), "pretrain": PretrainConfig(**pre),
-        "skillscrafter": SkillsCrafterConfig(**d["skillscrafter"]),
-        "train": TrainConfig(**d["train"]),
-        "eval_skills": tuple(d.get("eval_skills", ()))})
 
 
 def compare(runs: list[str]) -> str:

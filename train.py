@@ -100,6 +100,30 @@ def config_dict(cfg: RunConfig) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
 
 
+def config_from_dict(d: dict) -> RunConfig:
+    """The `RunConfig` that `config_dict` stored (its inverse)."""
+    from sc_jax.policy import PolicyConfig
+
+    pre = dict(d["pretrain"])
+    pre["policy"] = PolicyConfig(**pre["policy"])
+    return RunConfig(**{
+        **d, "stream": tuple(d["stream"]), "methods": tuple(d["methods"]),
+        "data": DataConfig(**d["data"]), "pretrain": PretrainConfig(**pre),
+        "skillscrafter": SkillsCrafterConfig(**d["skillscrafter"]),
+        "train": TrainConfig(**d["train"]),
+        "eval_skills": tuple(d.get("eval_skills", ()))})
+
+
+def load_run(run: str | Path) -> tuple[RunConfig, dict]:
+    """A run directory's configuration and its `progress.json` (finished stages per method)."""
+    path = Path(run) / "progress.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{run} holds no run (no progress.json); train one with "
+                                f"`python train.py demo --run {run}`")
+    progress = json.loads(path.read_text())
+    return config_from_dict(progress["config"]), progress
+
+
 def stream_hash(cfg: RunConfig) -> str:
     """Hash of everything that decides the stream's numbers (not paths, resume, progress)."""
     d = config_dict(cfg)
@@ -249,7 +273,9 @@ def run_stream(cfg: RunConfig, name: str, method, demos: dict, pc, encoder, run:
         done.append(rec)
         write_json_atomic(run / "progress.json", progress)
         log("stage", method=name, **rec)
-        runtime.relieve_map_pressure(where=f"after {name} stage {t + 1}")
+        released = runtime.relieve_map_pressure(where=f"after {name} stage {t + 1}")
+        if released:
+            log("release_compiled", method=name, stage=t, **released)
         print(f"[{name}] {t + 1:2d}/{len(cfg.stream)} {sid}: SR_gt {rec['sr_gt']:.2f} "
               f"(train {train_s:.0f}s, stage {rec['seconds']:.0f}s)"
               + (f"  open-world {rec['open_world']}" if "open_world" in rec else ""),

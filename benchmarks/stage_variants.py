@@ -55,9 +55,7 @@ def main(argv=None) -> int:
 
     runtime.configure()
     import jax
-    import tyro
 
-    import evaluate
     import tasks
     import train as train_mod
     from sc_jax import metrics
@@ -65,11 +63,10 @@ def main(argv=None) -> int:
     from sc_jax.methods.skillscrafter import SkillsCrafter
     from sc_jax.text import TextEncoder
 
-    prog = Path(args.run) / "progress.json"
-    if not prog.exists():
-        raise SystemExit(f"error: {prog} not found (a run directory written by train.py)")
-    cfg = evaluate._config_from(json.loads(prog.read_text())["config"], train_mod, tyro,
-                                dataclasses)
+    try:
+        cfg, _ = train_mod.load_run(args.run)
+    except FileNotFoundError as err:
+        raise SystemExit(f"error: {err}") from None
     tasks.make(args.skill)  # unknown skill → a clear error before any work
     cfg = dataclasses.replace(cfg, stream=(args.skill,))
     params, pc = train_mod.ensure_base(cfg, lambda *a, **k: None)

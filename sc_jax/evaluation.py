@@ -52,7 +52,9 @@ def evaluate_method(method, config: policy_lib.PolicyConfig, episodes: int, seed
                     "top_skill": np.asarray(ctx["skill"]).tolist(),
                     "seconds": round(time.perf_counter() - t0, 2)}
         bar.set_postfix(skill=sid, success=f"{k / episodes:.2f}")
-        runtime.relieve_map_pressure(where=f"after evaluating {sid}")
+        released = runtime.relieve_map_pressure(where=f"after evaluating {sid}")
+        if released:
+            out[sid]["released_compiled"] = released
     return out
 
 

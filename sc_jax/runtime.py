@@ -100,20 +100,21 @@ def release_compiled() -> None:
     gc.collect()
 
 
-def relieve_map_pressure(threshold: float = 0.5, where: str = "") -> bool:
+def relieve_map_pressure(threshold: float = 0.5, where: str = "") -> dict | None:
     """`release_compiled()` if the mappings exceed `threshold` × `vm.max_map_count`.
 
-    Returns whether it released. A no-op where the counts are unknown (not Linux).
+    Returns None if nothing was released (also where the counts are unknown: not Linux), else
+    `{"maps_before", "maps_after", "max_map_count"}` for the caller's log.
     """
     n, cap = map_count(), max_map_count()
     if n is None or cap is None or n <= threshold * cap:
-        return False
+        return None
     release_compiled()
     after = map_count()
     print(f"[runtime] {n} memory maps of the {cap} the kernel allows (vm.max_map_count)"
           f"{' ' + where if where else ''}: dropped the compiled programs ({after} left); "
           "they reload from the compilation cache", file=sys.stderr, flush=True)
-    return True
+    return {"maps_before": n, "maps_after": after, "max_map_count": cap}
 
 
 def _backend_initialised() -> bool:

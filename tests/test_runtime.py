@@ -48,11 +48,12 @@ def test_relieve_map_pressure_drops_compiled_programs_only_above_threshold(monke
     f(x)
     assert len(traces) == 1
     monkeypatch.setattr(runtime, "max_map_count", lambda: 10**12)  # far below the cap
-    assert runtime.relieve_map_pressure(0.5) is False
+    assert runtime.relieve_map_pressure(0.5) is None
     f(x)
     assert len(traces) == 1  # still compiled
     monkeypatch.setattr(runtime, "max_map_count", lambda: 2)  # far above the cap
-    assert runtime.relieve_map_pressure(0.5, where="in the test") is True
+    rel = runtime.relieve_map_pressure(0.5, where="in the test")
+    assert rel is not None and rel["max_map_count"] == 2 and rel["maps_before"] > 2
     assert "vm.max_map_count" in capsys.readouterr().err
     assert float(f(x)[0]) == 2.0  # still usable, and traced again
     assert len(traces) == 2
@@ -62,6 +63,6 @@ def test_relieve_map_pressure_is_a_no_op_when_counts_are_unknown(monkeypatch):
     f, traces = _traced_function()
     f(jnp.ones(2))
     monkeypatch.setattr(runtime, "map_count", lambda: None)
-    assert runtime.relieve_map_pressure(0.0) is False
+    assert runtime.relieve_map_pressure(0.0) is None
     f(jnp.ones(2))
     assert len(traces) == 1

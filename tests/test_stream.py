@@ -88,6 +88,12 @@ def test_toy_stream_runs_end_to_end(toy):
     # INA ran at stage 2 and its weights are on the simplex over the one earlier skill.
     ina = progress["methods"]["skillscrafter"]["stages"][1]["train"]
     assert np.isfinite(ina["nll"])
+    # The stored configuration rebuilds the config the run was started with (what evaluate.py
+    # and benchmarks/stage_variants.py load).
+    loaded, stored = train_mod.load_run(run)
+    assert loaded == cfg and stored == progress
+    with pytest.raises(FileNotFoundError, match="no progress.json"):
+        train_mod.load_run(run / "missing")
 
 
 def test_evaluate_with_top_routing_writes_aside(toy, monkeypatch):
