@@ -203,9 +203,11 @@ def make_method(name: str, cfg: RunConfig, params, pc, encoder):
     from sc_jax.methods import SeqFT, SkillsCrafter
 
     if name == "skillscrafter":
-        return SkillsCrafter(cfg.skillscrafter, pc, params, cfg.train, encoder)
+        return SkillsCrafter(cfg.skillscrafter, pc, params, cfg.train, encoder,
+                             progress=cfg.progress)
     if name == "seqft":
-        return SeqFT(pc, params, cfg.train, encoder, t_max=cfg.skillscrafter.t_max)
+        return SeqFT(pc, params, cfg.train, encoder, t_max=cfg.skillscrafter.t_max,
+                     progress=cfg.progress)
     raise ValueError(f"unknown method {name!r}; known: skillscrafter, seqft")
 
 

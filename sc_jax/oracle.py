@@ -365,6 +365,12 @@ def main(argv: list[str] | None = None) -> int:
     if not cfg.seeds:
         print("error: --seeds needs at least one seed", file=sys.stderr)
         return 2
+    legacy = sorted(p.parent.name for p in Path(cfg.out).glob("S*/eval.json"))
+    if legacy:
+        print(f"[oracle] {cfg.out} holds caches of the earlier single-seed layout "
+              f"(<out>/<skill>: {', '.join(legacy)}), which are not read; they are seed 0's "
+              f"unless --seed was given: `mkdir -p {cfg.out}/seed0 && mv {cfg.out}/S* "
+              f"{cfg.out}/seed0/` keeps them", file=sys.stderr)
     for seed in cfg.seeds:
         for s in skills:
             r = oracle.evaluate(s, seed)

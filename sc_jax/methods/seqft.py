@@ -30,8 +30,10 @@ class SeqFT:
     name = "seqft"
 
     def __init__(self, pc: policy_lib.PolicyConfig, base_params: Any,
-                 train: training.TrainConfig, encoder: TextEncoder, t_max: int = 16):
+                 train: training.TrainConfig, encoder: TextEncoder, t_max: int = 16, *,
+                 progress: bool = True):
         self.pc, self.train_cfg, self.encoder, self.t_max = pc, train, encoder, t_max
+        self.progress = progress  # per-epoch progress bars while learning
         self.base = base_params
         self.kb = knowledge.KnowledgeBase(knowledge.tree_hash(base_params), self.describe())
 
@@ -56,7 +58,7 @@ class SeqFT:
         state = training.init_state(adapters, opt)
         state, history = training.fit(_epoch_fn(self.pc, self.train_cfg), state, self.base,
                                       data.samples, k_train, self.train_cfg.epochs,
-                                      desc=f"{data.skill_id} seq-ft")
+                                      progress=self.progress, desc=f"{data.skill_id} seq-ft")
         meta = {"stage": stage, "demos": data.num_demos, "samples": int(data.samples.count),
                 "train": history[-1] if history else {},
                 "seconds": float(sum(h["seconds"] for h in history))}

@@ -161,8 +161,9 @@ class SkillsCrafter:
     name = "skillscrafter"
 
     def __init__(self, cfg: SkillsCrafterConfig, pc: policy_lib.PolicyConfig, base_params: Any,
-                 train: training.TrainConfig, encoder: TextEncoder):
+                 train: training.TrainConfig, encoder: TextEncoder, *, progress: bool = True):
         self.cfg, self.pc, self.train_cfg, self.encoder = cfg, pc, train, encoder
+        self.progress = progress  # per-epoch progress bars while learning
         self.base = base_params
         self.kb = knowledge.KnowledgeBase(knowledge.tree_hash(base_params), self.describe())
         self._params_cache: tuple[int, dict] | None = None
@@ -249,7 +250,8 @@ class SkillsCrafter:
         state = training.init_state(trainable, opt)
         epoch = _epoch_fn(pc, cfg, self.train_cfg)
         state, history = training.fit(epoch, state, frozen, data.samples, k_train,
-                                      self.train_cfg.epochs, desc=f"{data.skill_id} train")
+                                      self.train_cfg.epochs, progress=self.progress,
+                                      desc=f"{data.skill_id} train")
         learned = base.host_copy(state.trainable)
         gates = learned.get("gates", base.constant_gates(pc))
         final = history[-1] if history else {}
