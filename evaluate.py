@@ -4,6 +4,7 @@
     python evaluate.py runs/demo --episodes 400    # more episodes per skill
     python evaluate.py --compare runs/a runs/b     # several evaluated runs in one table
     python evaluate.py runs/demo --routing top --skills S17 S18   # TOP at inference only
+    python evaluate.py runs/demo --embed bare     # route without the embodiment mask
 
 Every skill runs `--episodes` vmapped episodes (≥ 200 by default; the paper uses 25) with the
 held-out instruction phrasings; the agent sees only the instruction and the observation.
@@ -16,7 +17,10 @@ SkSA rule at inference only (`top`: SPEC §5's TOP, ω one-hot at argmax; `paper
 the Eq. 11 variants); the stream is not retrained, so INA's initialisations during training
 stay those of the run's own rule. Such results go to `<run>/eval_<routing>/`, never over the
 run's own `results.json`. (The paper's TOP row is a separately trained model; this isolates
-the inference-time aggregation, which is what S17/S18 depend on.)
+the inference-time aggregation, which is what S17/S18 depend on.) `--embed
+template|bare|bare+embodiment` likewise re-routes with other routing embeddings
+(`SkillsCrafterConfig.embed`) at inference only; its results go to `<run>/eval_embed_<embed>/`
+(`eval_<routing>_embed_<embed>/` with both).
 """
 
 from __future__ import annotations
@@ -34,11 +38,12 @@ ROUTINGS = ("top", "paper", "official")  # SkSA rules `--routing` can impose at 
 def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = None,
                  replan_every: int | None = None, methods: list[str] | None = None,
                  progress: bool = True, skills: tuple[str, ...] | None = None,
-                 routing: str | None = None) -> dict:
+                 routing: str | None = None, embed: str | None = None) -> dict:
     """Evaluate the final knowledge base of every method of a run; writes the report.
 
-    `routing` overrides SkillsCrafter's SkSA rule at inference (see the module docstring);
-    the report then goes to `<run>/eval_<routing>/` and only SkillsCrafter is evaluated.
+    `routing` overrides SkillsCrafter's SkSA rule and `embed` its routing embeddings at
+    inference (see the module docstring); the report then goes to `<run>/eval_…/` and only
+    SkillsCrafter is evaluated.
     """
     runtime.configure()
     import dataclasses
@@ -61,7 +66,17 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
             dataclasses.replace(sk, top=False, weights=routing)
         cfg = dataclasses.replace(cfg, skillscrafter=sk)
         methods = ["skillscrafter"]
-        out_dir = run / f"eval_{routing}"
+    if embed is not None:
+        from sc_jax.methods.skillscrafter import EMBED_MODES
+
+        if embed not in EMBED_MODES:
+            raise ValueError(f"embed must be one of {EMBED_MODES}, not {embed!r}")
+        cfg = dataclasses.replace(cfg, skillscrafter=dataclasses.replace(cfg.skillscrafter,
+                                                                         embed=embed))
+        methods = ["skillscrafter"]
+    if routing is not None or embed is not None:
+        out_dir = run / "_".join(["eval"] + ([routing] if routing else [])
+                                 + ([f"embed_{embed}"] if embed else []))
     seed = cfg.seed if seed is None else seed
     replan_every = cfg.replan_every if replan_every is None else replan_every
     params, pc, _ = load_base(cfg.pretrain.out, cfg.pretrain.policy)
@@ -133,6 +148,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--routing", choices=ROUTINGS,
                    help="re-evaluate SkillsCrafter with this SkSA rule at inference only "
                         "(report in RUN/eval_ROUTING/)")
+    p.add_argument("--embed", choices=("template", "bare", "bare+embodiment"),
+                   help="re-evaluate SkillsCrafter with these routing embeddings at inference "
+                        "only (report in RUN/eval_embed_EMBED/)")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
     if a.compare:
@@ -144,7 +162,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--episodes must be positive")
     try:
         evaluate_run(a.run, episodes=a.episodes, seed=a.seed, methods=a.methods,
-                     progress=not a.quiet, skills=a.skills, routing=a.routing)
+                     progress=not a.quiet, skills=a.skills, routing=a.routing,
+                     embed=a.embed)
     except (FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -113,15 +113,21 @@ def test_evaluate_with_top_routing_writes_aside(toy, monkeypatch):
     out = evaluate.evaluate_run(run, episodes=8, skills=("S1",), routing="top",
                                 progress=False)
     assert set(out) == {"skillscrafter"} and [m[0] for m in made] == ["skillscrafter"]
+    # The spy is the check that TOP is used: in this toy run the embodiment mask leaves one
+    # candidate per skill, so every rule gives one-hot weights and the results cannot differ.
     assert made[0][1].top and not cfg.skillscrafter.top  # only the inference rule changed
     saved = json.loads((run / "eval_top" / "results.json").read_text())
-    w = np.asarray(saved["skillscrafter"]["final"]["S1"]["weights_mean"])
-    # Weights on the simplex's corners. In this toy run that holds under either rule (the
-    # embodiment mask leaves one Franka skill), so the spy above is what checks TOP is used.
-    assert set(np.unique(w)) <= {0.0, 1.0}
+    assert saved["skillscrafter"]["final"]["S1"]["episodes"] == 8
+    made.clear()
+    evaluate.evaluate_run(run, episodes=8, skills=("S1",), embed="bare", progress=False)
+    assert [(m[0], m[1].embed, m[1].top) for m in made] == [("skillscrafter", "bare", False)]
+    assert cfg.skillscrafter.embed != "bare"
+    assert (run / "eval_embed_bare" / "results.json").exists()
     assert (run / "results.json").read_bytes() == before
     with pytest.raises(ValueError, match="routing"):
         evaluate.evaluate_run(run, episodes=8, skills=("S1",), routing="nearest")
+    with pytest.raises(ValueError, match="embed"):
+        evaluate.evaluate_run(run, episodes=8, skills=("S1",), embed="clip")
 
 
 def test_existing_run_needs_resume_or_overwrite(toy):

@@ -73,7 +73,14 @@ class SkillsCrafterConfig:
     # Routing embeddings, see the module docstring. Measured (benchmarks/routing.py, 96
     # held-out phrasings of S1–S16, paper weights): all three route 100% correctly, but the
     # template spreads the weights (mean weight on the true skill 0.23) where the bare
-    # instruction with the embodiment mask concentrates them (0.84).
+    # instruction with the embodiment mask concentrates them (0.84). The mask costs the open
+    # world: re-routing the `make demo` knowledge base (seed 0) with "bare" at inference only
+    # (`evaluate.py --embed bare`, 200 episodes per skill) left S1–S16 as they were (15 of 16
+    # ASRs identical, S15 1.5% vs 1.0%; argmax ω right for all 16, S14 0.978 with 0.019 on
+    # S5) and raised S18 from 1.0% to 17.0%: S18 (UR5, open/close drawers) then routes to
+    # S1 (Franka, open-drawer) with weight 1.0 instead of among the UR5 skills. TOP with
+    # "bare" gives S18 the same 17.0%. Not the default yet: INA also routes with this mode
+    # during training, and a stream trained with "bare" has not been measured.
     embed: str = "bare+embodiment"
     tau: float = 1.0  # τ_g
     # Initial gate bias towards inject (SPEC is silent on H's init): an untrained gate skips a
