@@ -1,7 +1,9 @@
-"""One skill learned alone as stage 1 of a run, under SkillsCrafter config variants.
+"""One skill learned as one stage of a run, under SkillsCrafter config variants.
 
     python benchmarks/stage_variants.py runs/demo --skill S1 \
         --variant inject_bias=1 --variant inject_bias=5 --variant no_ggm=true
+    python benchmarks/stage_variants.py runs/demo --skill S12 --after 11 \
+        --variant no_ina=false --variant no_ina=true --variant no_sot=true
 
 Isolates what a `SkillsCrafterConfig` field does to a single skill's success, without the
 stream around it (no earlier skills: no INA, no SOT, routing weight 1). Each variant trains
@@ -10,6 +12,11 @@ stage-1 key of `train.py`) with the given fields replaced, and is evaluated clos
 exactly the episodes of that run's SR_gt for the skill. Prints one JSON object per variant:
 success, its Wilson 95% interval, the last epoch's NLL and training inject rate, seconds.
 This is how `SkillsCrafterConfig.inject_bias` was chosen (see its comment).
+
+`--after N` learns the skill as stage N+1 instead, on top of the run's SkillsCrafter knowledge
+base after its stage N (a copy: the run is not touched), with train.py's key of that stage and
+SR_gt routing over the N+1 skills — so INA and SOT act as in the stream. With the run's own
+stream skill and no variant this reproduces that stage of the run.
 """
 
 from __future__ import annotations
@@ -17,7 +24,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -46,6 +55,8 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run", help="a run directory written by train.py (its progress.json)")
     p.add_argument("--skill", default="S1")
+    p.add_argument("--after", type=int, default=0,
+                   help="learn on top of the run's knowledge base after this many stages")
     p.add_argument("--variant", action="append", default=[],
                    help="field overrides, e.g. inject_bias=3 or no_ggm=true (repeatable; "
                         "none: the run's own configuration)")
@@ -58,15 +69,19 @@ def main(argv=None) -> int:
 
     import tasks
     import train as train_mod
-    from sc_jax import metrics
+    from sc_jax import knowledge, metrics
     from sc_jax.methods import base
     from sc_jax.methods.skillscrafter import SkillsCrafter
     from sc_jax.text import TextEncoder
 
     try:
-        cfg, _ = train_mod.load_run(args.run)
+        cfg, progress = train_mod.load_run(args.run)
     except FileNotFoundError as err:
         raise SystemExit(f"error: {err}") from None
+    stages = progress["methods"].get("skillscrafter", {}).get("stages", [])
+    if not 0 <= args.after <= len(stages):
+        raise SystemExit(f"error: --after {args.after}: the run has {len(stages)} finished "
+                         "SkillsCrafter stages")
     tasks.make(args.skill)  # unknown skill → a clear error before any work
     cfg = dataclasses.replace(cfg, stream=(args.skill,))
     params, pc = train_mod.ensure_base(cfg, lambda *a, **k: None)
@@ -77,20 +92,27 @@ def main(argv=None) -> int:
     methods = list(cfg.methods)
     m_index = methods.index("skillscrafter") if "skillscrafter" in methods else 0
     # train.py's keys for stage 1 of SkillsCrafter and for this skill's SR_gt episodes.
-    key = jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.seed), m_index), 0)
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.seed), m_index), args.after)
     ev_key = jax.random.fold_in(jax.random.key(cfg.seed + 1), int(args.skill[1:]))
     fields = {f.name: getattr(cfg.skillscrafter, f.name)
               for f in dataclasses.fields(cfg.skillscrafter)}
     for text in args.variant or [""]:
         over = parse_variant(text, fields)
         method = SkillsCrafter(dataclasses.replace(cfg.skillscrafter, **over), pc, params,
-                               cfg.train, encoder)
+                               cfg.train, encoder, progress=False)
+        if args.after:
+            with tempfile.TemporaryDirectory() as tmp:
+                kb = Path(tmp) / "kb"
+                shutil.copytree(Path(args.run) / "skillscrafter" / "kb", kb)
+                (kb / knowledge.LATEST).write_text(stages[args.after - 1]["kb_version"] + "\n")
+                method.load(kb)
         t0 = time.perf_counter()
-        meta = method.learn(0, data, key)
+        meta = method.learn(args.after, data, key)
         res, _ = base.evaluate(env, method, ev_key, cfg.episodes, config=pc,
-                               replan_every=cfg.replan_every, upto=1)
+                               replan_every=cfg.replan_every, upto=args.after + 1)
         k = int(res.success.sum())
-        print(json.dumps({"variant": over, "skill": args.skill, "episodes": cfg.episodes,
+        print(json.dumps({"variant": over, "skill": args.skill, "after": args.after,
+                          "episodes": cfg.episodes,
                           "success": k / cfg.episodes,
                           "ci95": metrics.wilson_interval(k, cfg.episodes),
                           "nll": meta["train"].get("nll"),

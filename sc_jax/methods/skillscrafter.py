@@ -53,7 +53,15 @@ class SkillsCrafterConfig:
 
     lam_sot: float = 0.1  # λ of Eq. 3
     lam_sparse: float = 0.01  # λ_s
-    sot_mode: str = "abs"  # SPEC §2: abs | square | signed
+    # SPEC §2: abs | square | signed. Measured (`benchmarks/stage_variants.py runs/demo --skill
+    # Sk --after k-1`: skill k learned on top of the `make demo` knowledge base of stages
+    # 1…k-1, SR_gt on the run's 200 episodes), `abs` (the default, the run) vs `square`:
+    # S3 40.5% vs 47.5%, S5 23% vs 36.5%, S7 9.5% vs 10%, S12 19% vs 78.5% (S12 with λ = 0
+    # 78.5%, with λ = 0.01 72%; the per-skill oracle over 3 seeds: 44, 35.7, 10, 67.2%). B_t
+    # starts at 0, where |tr(B̃_iᵀ B̃_t)| has a gradient of size ~1/ε whatever the alignment;
+    # the square's vanishes there. Not the default yet: a whole stream with `square` (its
+    # forgetting and final ASR) has not been run.
+    sot_mode: str = "abs"
     sot_eps: float = 0.01
     gamma: float = 5.0  # Eq. 11
     r_s: int = 20
