@@ -5,10 +5,11 @@
     python benchmarks/stage_variants.py runs/demo --skill S12 --after 11 \
         --variant no_ina=false --variant no_ina=true --variant no_sot=true
 
-Isolates what a `SkillsCrafterConfig` field does to a single skill's success, without the
-stream around it (no earlier skills: no INA, no SOT, routing weight 1). Each variant trains
-the skill with the run's own configuration (base, demonstrations, training settings, seed and
-stage-1 key of `train.py`) with the given fields replaced, and is evaluated closed-loop on
+Isolates what a `SkillsCrafterConfig` field does to a single skill's success. By default
+without the stream around it (stage 1: no earlier skills, no INA, no SOT, routing weight 1).
+Each variant trains the skill with the run's own configuration (base, demonstrations,
+training settings, seed and stage key of `train.py`) with the given fields replaced, and is
+evaluated closed-loop on
 exactly the episodes of that run's SR_gt for the skill. Prints one JSON object per variant:
 success, its Wilson 95% interval, the last epoch's NLL and training inject rate, seconds.
 This is how `SkillsCrafterConfig.inject_bias` was chosen (see its comment).
@@ -91,7 +92,7 @@ def main(argv=None) -> int:
     data = base.stage_data(env, demos[args.skill], encoder, pc)
     methods = list(cfg.methods)
     m_index = methods.index("skillscrafter") if "skillscrafter" in methods else 0
-    # train.py's keys for stage 1 of SkillsCrafter and for this skill's SR_gt episodes.
+    # train.py's keys for SkillsCrafter's stage `after + 1` and this skill's SR_gt episodes.
     key = jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.seed), m_index), args.after)
     ev_key = jax.random.fold_in(jax.random.key(cfg.seed + 1), int(args.skill[1:]))
     fields = {f.name: getattr(cfg.skillscrafter, f.name)
