@@ -9,9 +9,9 @@ Isolates what a `SkillsCrafterConfig` field does to a single skill's success. By
 without the stream around it (stage 1: no earlier skills, no INA, no SOT, routing weight 1).
 Each variant trains the skill with the run's own configuration (base, demonstrations,
 training settings, seed and stage key of `train.py`) with the given fields replaced, and is
-evaluated closed-loop on
-exactly the episodes of that run's SR_gt for the skill. Prints one JSON object per variant:
-success, its Wilson 95% interval, the last epoch's NLL and training inject rate, seconds.
+evaluated closed-loop on exactly the episodes of that run's SR_gt for the skill. Prints one
+JSON object per variant: success, its Wilson 95% interval, the last epoch's NLL and training
+inject rate, seconds.
 This is how `SkillsCrafterConfig.inject_bias` was chosen (see its comment).
 
 `--after N` learns the skill as stage N+1 instead, on top of the run's SkillsCrafter knowledge
