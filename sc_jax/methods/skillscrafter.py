@@ -59,8 +59,9 @@ class SkillsCrafterConfig:
     # S3 40.5% vs 47.5%, S5 23% vs 36.5%, S7 9.5% vs 10%, S12 19% vs 78.5% (S12 with λ = 0
     # 78.5%, with λ = 0.01 72%; the per-skill oracle over 3 seeds: 44, 35.7, 10, 67.2%). B_t
     # starts at 0, where |tr(B̃_iᵀ B̃_t)| has a gradient of size ~1/ε whatever the alignment;
-    # the square's vanishes there. A whole `make demo` stream with `square`: mean SR_gt
-    # S1–S16 22.7% (`abs` 14.1%). Not the default yet: its final ASR (forgetting) is unmeasured.
+    # the square's vanishes there. A whole `make demo` stream with `square` (SkillsCrafter
+    # only): mean SR_gt S1–S16 22.7%, final ASR 24.3% (`abs`: 14.1%, 14.1%). Not the default
+    # yet: one seed, and `make demo` with it has not run from a clean clone.
     sot_mode: str = "abs"
     sot_eps: float = 0.01
     gamma: float = 5.0  # Eq. 11
