@@ -97,16 +97,18 @@ def main(argv=None) -> int:
     ev_key = jax.random.fold_in(jax.random.key(cfg.seed + 1), int(args.skill[1:]))
     fields = {f.name: getattr(cfg.skillscrafter, f.name)
               for f in dataclasses.fields(cfg.skillscrafter)}
+    tmp = tempfile.TemporaryDirectory()
+    kb = None
+    if args.after:  # one copy of the run's knowledge base, pointed at stage `after`
+        kb = Path(tmp.name) / "kb"
+        shutil.copytree(Path(args.run) / "skillscrafter" / "kb", kb)
+        (kb / knowledge.LATEST).write_text(stages[args.after - 1]["kb_version"] + "\n")
     for text in args.variant or [""]:
         over = parse_variant(text, fields)
         method = SkillsCrafter(dataclasses.replace(cfg.skillscrafter, **over), pc, params,
                                cfg.train, encoder, progress=False)
-        if args.after:
-            with tempfile.TemporaryDirectory() as tmp:
-                kb = Path(tmp) / "kb"
-                shutil.copytree(Path(args.run) / "skillscrafter" / "kb", kb)
-                (kb / knowledge.LATEST).write_text(stages[args.after - 1]["kb_version"] + "\n")
-                method.load(kb)
+        if kb is not None:
+            method.load(kb)
         t0 = time.perf_counter()
         meta = method.learn(args.after, data, key)
         res, _ = base.evaluate(env, method, ev_key, cfg.episodes, config=pc,
@@ -119,6 +121,7 @@ def main(argv=None) -> int:
                           "nll": meta["train"].get("nll"),
                           "inject_rate": meta["train"].get("inject_rate"),
                           "seconds": round(time.perf_counter() - t0, 1)}), flush=True)
+    tmp.cleanup()
     return 0
 
 
