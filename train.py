@@ -272,6 +272,7 @@ def run_stream(cfg: RunConfig, name: str, method, demos: dict, pc, encoder, run:
         path = method.save(mdir / "kb")
         rec["kb_version"] = path.name
         rec["seconds"] = round(time.perf_counter() - t0, 1)
+        rec["maps"] = runtime.map_count()  # memory maps of the process (see sc_jax.runtime)
         done.append(rec)
         write_json_atomic(run / "progress.json", progress)
         log("stage", method=name, **rec)
@@ -343,7 +344,7 @@ def train(cfg: RunConfig) -> int:
                               replan_every=cfg.replan_every, progress=cfg.progress,
                               skills=cfg.eval_skills or None)
     total = time.perf_counter() - t_start
-    log("done", seconds=round(total, 1))
+    log("done", seconds=round(total, 1), maps=runtime.map_count())
     print(f"[done] {run} in {total / 60:.1f} min", file=sys.stderr)
     return 0
 

@@ -18,6 +18,12 @@ while RAM is free: `make demo` died so at stage 14 of the stream, with 7.7 GB re
 24 GB machine. `relieve_map_pressure()` drops every compiled program when the process nears
 the cap (they come back from the persistent cache, ~11 s for that rollout instead of 35 s),
 and the long entry points call it between stages and skills.
+Measured in the `demo` stream (`make demo`): a skill's policy rollout adds 1150–1600 maps when
+it compiles and none when it is reused (Seq-FT and the final evaluation run the programs
+SkillsCrafter compiled); the training epoch adds ~600–1500 per new data-size bucket (S1–S4
+of both methods, `log.jsonl` records `maps` per stage). At threshold 0.5 the guard dropped
+every program after SkillsCrafter's last stage (33.8k maps) and each of the 18 rollouts was
+traced and loaded again for Seq-FT; the default is 0.75 × the cap (49k of 65530).
 """
 
 from __future__ import annotations
@@ -100,7 +106,7 @@ def release_compiled() -> None:
     gc.collect()
 
 
-def relieve_map_pressure(threshold: float = 0.5, where: str = "") -> dict | None:
+def relieve_map_pressure(threshold: float = 0.75, where: str = "") -> dict | None:
     """`release_compiled()` if the mappings exceed `threshold` × `vm.max_map_count`.
 
     Returns None if nothing was released (also where the counts are unknown: not Linux), else
