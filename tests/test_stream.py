@@ -86,8 +86,14 @@ def test_toy_stream_runs_end_to_end(toy):
     events = [json.loads(line)["event"] for line in open(run / "log.jsonl")]
     assert events.count("stage") == 4 and events[-1] == "done"
     # INA ran at stage 2 and its weights are on the simplex over the one earlier skill.
-    ina = progress["methods"]["skillscrafter"]["stages"][1]["train"]
-    assert np.isfinite(ina["nll"])
+    # (What INA initialises is checked in test_no_ina_leaves_A_at_random_init.)
+    kb = run / "skillscrafter" / "kb"
+    skills = json.loads((kb / knowledge.versions(kb)[-1] / "manifest.json").read_text())["skills"]
+    assert [s["skill_id"] for s in skills] == list(STREAM)
+    assert skills[0]["meta"]["ina_weights"] is None  # skill 1: random A
+    ina = skills[1]["meta"]["ina_weights"]
+    assert len(ina) == 1 and abs(ina[0] - 1.0) < 1e-6
+    assert np.isfinite(progress["methods"]["skillscrafter"]["stages"][1]["train"]["nll"])
     # The stored configuration rebuilds the config the run was started with (what evaluate.py
     # and benchmarks/stage_variants.py load).
     loaded, stored = train_mod.load_run(run)
