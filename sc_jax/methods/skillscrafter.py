@@ -53,16 +53,17 @@ class SkillsCrafterConfig:
 
     lam_sot: float = 0.1  # λ of Eq. 3
     lam_sparse: float = 0.01  # λ_s
-    # SPEC §2: abs | square | signed. Measured (`benchmarks/stage_variants.py runs/demo --skill
-    # Sk --after k-1`: skill k learned on top of the `make demo` knowledge base of stages
-    # 1…k-1, SR_gt on the run's 200 episodes), `abs` (the default, the run) vs `square`:
-    # S3 40.5% vs 47.5%, S5 23% vs 36.5%, S7 9.5% vs 10%, S12 19% vs 78.5% (S12 with λ = 0
-    # 78.5%, with λ = 0.01 72%; the per-skill oracle over 3 seeds: 44, 35.7, 10, 67.2%). B_t
-    # starts at 0, where |tr(B̃_iᵀ B̃_t)| has a gradient of size ~1/ε whatever the alignment;
-    # the square's vanishes there. A whole `make demo` stream with `square` (SkillsCrafter
-    # only): mean SR_gt S1–S16 22.7%, final ASR 24.3% (`abs`: 14.1%, 14.1%). Not the default
-    # yet: one seed, and `make demo` with it has not run from a clean clone.
-    sot_mode: str = "abs"
+    # SPEC §2: abs | square | signed, SPEC's default `abs`. Departure: the default is `square`.
+    # B_t starts at 0, where |tr(B̃_iᵀ B̃_t)| with B̃ = B/(‖B‖+ε) has a gradient of size ~1/ε
+    # per earlier skill whatever the alignment; the square's vanishes there, so it penalises
+    # alignment without pinning B_t near 0. Measured (`benchmarks/stage_variants.py runs/demo
+    # --skill Sk --after k-1`: skill k learned on the `abs` knowledge base of stages 1…k-1,
+    # SR_gt on the run's 200 episodes), `abs` vs `square`: S3 40.5% vs 47.5%, S5 23% vs
+    # 36.5%, S7 9.5% vs 10%, S12 19% vs 78.5% (S12 with λ = 0 78.5%, with λ = 0.01 72%; the
+    # per-skill oracle over 3 seeds: 44, 35.7, 10, 67.2%). Whole `demo` streams: see
+    # reports/demo_results.md (seed 0, SkillsCrafter: mean SR_gt S1–S16 14.1% with `abs`,
+    # 22.7% with `square`; final ASR 14.1% vs 24.3%; signed FR 1.7% vs −32.1%).
+    sot_mode: str = "square"
     sot_eps: float = 0.01
     gamma: float = 5.0  # Eq. 11
     r_s: int = 20
