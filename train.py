@@ -190,7 +190,9 @@ def ensure_demos(cfg: RunConfig, log: Log) -> dict:
                                            f"{d.meta.get('seed')}), need {want} (seed "
                                            f"{cfg.data.seed})")
         except dataset.DatasetError as err:
-            print(f"[demos] {sid}: generating {want} episodes ({err})", file=sys.stderr)
+            why = (f"none in {cfg.data.root}" if isinstance(err, dataset.DatasetMissing)
+                   else err)
+            print(f"[demos] {sid}: generating {want} episodes ({why})", file=sys.stderr)
             stats = generate.generate_skill(sid, want, cfg.data.root, cfg.data.seed,
                                             cfg.data.batch, progress=cfg.progress)
             log("demos", **stats)

@@ -74,7 +74,8 @@ def ensure_primitive_data(cfg: PretrainConfig, progress: bool = True) -> tuple[l
                 raise dataset.DatasetError(f"{d.num_episodes} < {cfg.episodes} episodes")
         except dataset.DatasetError as err:
             if progress:
-                print(f"generating {p.skill_id} ({p.scene}/{p.embodiment}): {err}",
+                why = "none yet" if isinstance(err, dataset.DatasetMissing) else err
+                print(f"generating {p.skill_id} ({p.scene}/{p.embodiment}): {why}",
                       file=sys.stderr)
             t0 = time.time()
             env = prim.make_primitive(p.skill_id)

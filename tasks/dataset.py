@@ -49,6 +49,10 @@ class DatasetError(RuntimeError):
     """A dataset that is missing, of another format or version, or corrupt."""
 
 
+class DatasetMissing(DatasetError):
+    """No dataset at the path (nothing generated there yet)."""
+
+
 @dataclass
 class Demos:
     """A loaded dataset. Arrays as in the module docstring; `instruction[e]` per episode."""
@@ -179,7 +183,7 @@ def load(root: str | Path, skill_id: str, verify: bool = True) -> Demos:
     d = Path(root) / skill_id
     meta_path, arr_path = d / META, d / ARRAYS
     if not meta_path.exists() or not arr_path.exists():
-        raise DatasetError(f"no dataset at {d} (expected {META} and {ARRAYS}); generate it with "
+        raise DatasetMissing(f"no dataset at {d} (expected {META} and {ARRAYS}); generate it with "
                            f"`python -m tasks.generate --skill {skill_id}`")
     try:
         meta = json.loads(meta_path.read_text())

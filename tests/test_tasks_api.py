@@ -88,8 +88,9 @@ def test_generate_writes_loadable_dataset(tmp_path, env):
 
 
 def test_dataset_errors(tmp_path):
-    with pytest.raises(dataset.DatasetError, match="tasks.generate --skill S5"):
+    with pytest.raises(dataset.DatasetMissing, match="tasks.generate --skill S5"):
         dataset.load(tmp_path, "S5")
+    assert issubclass(dataset.DatasetMissing, dataset.DatasetError)
     arrays = {"proprio": np.zeros((3, obs_lib.PROPRIO_DIM)),
               "objects": np.zeros((3, 8, obs_lib.OBJECT_DIM)),
               "mask": np.zeros((3, 8)), "action": np.zeros((3, 5))}
@@ -97,8 +98,9 @@ def test_dataset_errors(tmp_path):
     raw = bytearray((p / dataset.ARRAYS).read_bytes())
     raw[-1] ^= 0xFF
     (p / dataset.ARRAYS).write_bytes(bytes(raw))
-    with pytest.raises(dataset.DatasetError, match="checksum"):
+    with pytest.raises(dataset.DatasetError, match="checksum") as corrupt:
         dataset.load(tmp_path, "S5")
+    assert not isinstance(corrupt.value, dataset.DatasetMissing)  # reported as corrupt
     meta = json.loads((p / dataset.META).read_text())
     meta["version"] = 99
     (p / dataset.META).write_text(json.dumps(meta))
