@@ -102,6 +102,12 @@ def _fmt(x: float | None, pct: bool = True) -> str:
     return f"{100 * x:.1f}" if pct else f"{x:.3f}"
 
 
+def _pct(x: float | None) -> str:
+    """`_fmt` with a percent sign, which "n/a" does not take."""
+    f = _fmt(x)
+    return f if f == "n/a" else f + "%"
+
+
 def markdown(results: dict[str, dict]) -> str:
     """Tables 1–2 of the paper (ASR, FR) over methods, then per-method detail."""
     skills = [s for s in SKILL_ORDER if any(s in r["summary"]["per_skill"] for r in
@@ -131,14 +137,14 @@ def markdown(results: dict[str, dict]) -> str:
         extra = []
         if r.get("routing_accuracy") is not None:
             extra.append(f"routing accuracy (argmax ω = true skill, held-out phrasings): "
-                         f"{_fmt(r['routing_accuracy'])}%")
+                         f"{_pct(r['routing_accuracy'])}")
         if r.get("transfer"):
             t = r["transfer"]
-            extra.append(f"success-matrix transfer: FWT {_fmt(t['FWT'])}%, "
-                         f"NBT {_fmt(t['NBT'])}%, AUC {_fmt(t['AUC'])}%")
+            extra.append(f"success-matrix transfer: FWT {_pct(t['FWT'])}, "
+                         f"NBT {_pct(t['NBT'])}, AUC {_pct(t['AUC'])}")
         m = r["summary"]
-        extra.append(f"mean ASR S1–S16 {_fmt(m['asr_mean_stream'])}%, "
-                     f"mean FR S1–S16 {_fmt(m['fr_mean_stream'])}%")
+        extra.append(f"mean ASR S1–S16 {_pct(m['asr_mean_stream'])}, "
+                     f"mean FR S1–S16 {_pct(m['fr_mean_stream'])}")
         lines += [""] + [f"- {e}" for e in extra]
     return "\n".join(lines) + "\n"
 
