@@ -61,8 +61,9 @@ class SkillsCrafterConfig:
     # SR_gt on the run's 200 episodes), `abs` vs `square`: S3 40.5% vs 47.5%, S5 23% vs
     # 36.5%, S7 9.5% vs 10%, S12 19% vs 78.5% (S12 with λ = 0 78.5%, with λ = 0.01 72%; the
     # per-skill oracle over 3 seeds: 44, 35.7, 10, 67.2%). Whole `demo` streams: see
-    # reports/demo_results.md (seed 0, SkillsCrafter: mean SR_gt S1–S16 14.1% with `abs`,
-    # 22.7% with `square`; final ASR 14.1% vs 24.3%; signed FR 1.7% vs −32.1%).
+    # reports/demo_results.md (SkillsCrafter, mean over S1–S16, `abs` vs `square`: SR_gt
+    # 14.1% vs 22.7% (seed 0) and 11.2% vs 15.8% (seed 1); final ASR 14.1% vs 24.3% and
+    # 11.0% vs 15.4%, against the per-skill oracle's 20.1%; routing 100% in all four).
     sot_mode: str = "square"
     sot_eps: float = 0.01
     gamma: float = 5.0  # Eq. 11
