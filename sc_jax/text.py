@@ -10,12 +10,11 @@ the attention mask, `x / max(‖x‖, 1e-12)`. Weights come from the wheel `gt-a
 tokens) — so new batch sizes and lengths reuse compiled code; every chunk is split over the
 local devices. Masked positions get exactly zero attention and pooling weight, so padding
 changes an embedding by float reassociation only (~1e-7). The batch is fixed per length, not
-fitted to the chunk, because the row count does move an embedding by that much (measured on
-a 12-token bucket: one text in batches of 2, 4, 8, 16 rows differs from the same text in the
-bucket's fixed 170 rows by up to 1.2e-7; 64 rows agreed bit for bit), while its row does
-not: an embedding is then a function of its text alone, bit for bit, whatever else is encoded
-with it — what makes runs with different cache histories agree. Embeddings are cached per
-exact string.
+fitted to the chunk, because the row count does move an embedding by that much (measured: a
+text alone in batches of 2, 4, 8, 16 rows vs 64 rows differs by up to 1.2e-7), while its row
+does not: an embedding is then a function of its text alone, bit for bit, whatever else is
+encoded with it — what makes runs with different cache histories agree. Embeddings are cached
+per exact string.
 """
 
 from __future__ import annotations
