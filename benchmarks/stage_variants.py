@@ -15,9 +15,9 @@ inject rate, seconds.
 This is how `SkillsCrafterConfig.inject_bias` was chosen (see its comment).
 
 `--after N` learns the skill as stage N+1 instead, on top of the run's SkillsCrafter knowledge
-base after its stage N (a copy: the run is not touched), with train.py's key of that stage and
-SR_gt routing over the N+1 skills — so INA and SOT act as in the stream. With the run's own
-stream skill and no variant this reproduces that stage of the run.
+base after its stage N (loaded read-only: the run is not touched), with train.py's key of
+that stage and SR_gt routing over the N+1 skills — so INA and SOT act as in the stream. With
+the run's own stream skill and no variant this reproduces that stage of the run.
 """
 
 from __future__ import annotations
@@ -25,9 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -70,7 +68,7 @@ def main(argv=None) -> int:
 
     import tasks
     import train as train_mod
-    from sc_jax import knowledge, metrics
+    from sc_jax import metrics
     from sc_jax.methods import base
     from sc_jax.methods.skillscrafter import SkillsCrafter
     from sc_jax.text import TextEncoder
@@ -97,18 +95,14 @@ def main(argv=None) -> int:
     ev_key = jax.random.fold_in(jax.random.key(cfg.seed + 1), int(args.skill[1:]))
     fields = {f.name: getattr(cfg.skillscrafter, f.name)
               for f in dataclasses.fields(cfg.skillscrafter)}
-    tmp = tempfile.TemporaryDirectory()
-    kb = None
-    if args.after:  # one copy of the run's knowledge base, pointed at stage `after`
-        kb = Path(tmp.name) / "kb"
-        shutil.copytree(Path(args.run) / "skillscrafter" / "kb", kb)
-        (kb / knowledge.LATEST).write_text(stages[args.after - 1]["kb_version"] + "\n")
+    # The run's knowledge base as it was after stage `after` (read only: nothing is saved).
+    kb_version = stages[args.after - 1]["kb_version"] if args.after else None
     for text in args.variant or [""]:
         over = parse_variant(text, fields)
         method = SkillsCrafter(dataclasses.replace(cfg.skillscrafter, **over), pc, params,
                                cfg.train, encoder, progress=False)
-        if kb is not None:
-            method.load(kb)
+        if kb_version is not None:
+            method.load(Path(args.run) / "skillscrafter" / "kb", version=kb_version)
         t0 = time.perf_counter()
         meta = method.learn(args.after, data, key)
         res, _ = base.evaluate(env, method, ev_key, cfg.episodes, config=pc,
@@ -121,7 +115,6 @@ def main(argv=None) -> int:
                           "nll": meta["train"].get("nll"),
                           "inject_rate": meta["train"].get("inject_rate"),
                           "seconds": round(time.perf_counter() - t0, 1)}), flush=True)
-    tmp.cleanup()
     return 0
 
 

@@ -316,11 +316,12 @@ class SkillsCrafter:
     def save(self, directory: str | Path) -> Path:
         return self.kb.save(directory)
 
-    def load(self, directory: str | Path) -> None:
+    def load(self, directory: str | Path, version: str | None = None) -> None:
+        """Load the knowledge base at `directory`: its newest version, or `version`."""
         pc = self.pc
         self.kb = knowledge.KnowledgeBase.load(
             directory, policy_lib.init_adapters(jax.random.key(0), pc),
-            base.constant_gates(pc), base_hash=knowledge.tree_hash(self.base))
+            base.constant_gates(pc), base_hash=knowledge.tree_hash(self.base), version=version)
         self._params_cache = None
 
 
