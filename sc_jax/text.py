@@ -6,10 +6,16 @@ the attention mask, `x / max(‖x‖, 1e-12)`. Weights come from the wheel `gt-a
 (read with `safetensors.numpy`, no PyTorch).
 
 `TextEncoder.encode` sorts texts by token count and pads each chunk to a bucket — the length to
-8, 12, 16, 24, …, 192, 256, the batch to n_devices·2^k rows (at most `max_tokens` tokens) — so
-new batch sizes and lengths reuse compiled code; every chunk is split over the local devices.
-Masked positions get exactly zero attention and pooling weight, so padding changes an
-embedding by float reassociation only (~1e-7). Embeddings are cached per exact string.
+8, 12, 16, 24, …, 192, 256, the batch to the fixed row count of that length (`max_tokens`
+tokens) — so new batch sizes and lengths reuse compiled code; every chunk is split over the
+local devices. Masked positions get exactly zero attention and pooling weight, so padding
+changes an embedding by float reassociation only (~1e-7). The batch is fixed per length, not
+fitted to the chunk, because the row count does move an embedding by that much (measured on
+a 12-token bucket: one text in batches of 2, 4, 8, 16 rows differs from the same text in the
+bucket's fixed 170 rows by up to 1.2e-7; 64 rows agreed bit for bit), while its row does
+not: an embedding is then a function of its text alone, bit for bit, whatever else is encoded
+with it — what makes runs with different cache histories agree. Embeddings are cached per
+exact string.
 """
 
 from __future__ import annotations
@@ -372,8 +378,8 @@ class TextEncoder:
             rows = max(n_dev, self.max_tokens // seq // n_dev * n_dev)
             stop = min(start + rows, int(np.searchsorted(lengths[order], seq, side="right")))
             chunk = order[start:stop]
-            # Batch buckets n_dev·2^k, capped at `rows`: each splits evenly over the devices.
-            batch = _fit(len(chunk), _buckets(n_dev, rows))
+            # Always `rows` rows (see the module docstring); they split evenly over the devices.
+            batch = rows
             # Dispatch is asynchronous: the next chunk is padded while this one runs.
             ids, mask = jax.device_put(_pad([tokens[i] for i in chunk], batch, seq), self._rows)
             pending.append((chunk, _embed_bucket(self.params, ids, mask, self.config)))
@@ -384,7 +390,8 @@ class TextEncoder:
         return out
 
     def _model_fingerprint(self) -> str:
-        digest = hashlib.sha256(str(self.max_seq_length).encode())
+        # The layout tag: embeddings of caches written before fixed batches differ by ~1e-7.
+        digest = hashlib.sha256(f"{self.max_seq_length} fixed-batch".encode())
         for name in ("config.json", "tokenizer.json", "model.safetensors"):
             digest.update((self.model_dir / name).read_bytes())
         return digest.hexdigest()
@@ -399,7 +406,8 @@ def _read_cache(path: Path, fingerprint: str) -> dict[str, np.ndarray]:
             stored = str(f["fingerprint"])
             offsets, utf8, emb = f["offsets"], f["utf8"].tobytes(), f["embeddings"]
         if stored != fingerprint:
-            warnings.warn(f"{path} was built by another model; rebuilding it", stacklevel=3)
+            warnings.warn(f"{path} was built by another model or encoder version; rebuilding it",
+                          stacklevel=3)
             return {}
         if emb.shape != (len(offsets) - 1, EMBED_DIM) or offsets[-1] != len(utf8):
             raise ValueError("inconsistent array shapes")

@@ -153,6 +153,19 @@ def test_padding_does_not_change_embeddings(encoder):
     np.testing.assert_allclose(batched, alone, atol=1e-5)
 
 
+def test_embedding_depends_on_its_text_only_bit_for_bit(encoder):
+    # What else is encoded in the same call (how many texts, which row) must not move a bit:
+    # cached embeddings from another history then equal fresh ones exactly.
+    text = "open the top drawer"
+    others = ["close the jar", "turn the faucet handle", "lift the mug", "press the button"]
+    encoder.clear_cache()
+    alone = encoder.encode([text])[0]
+    for batch in ([*others, text], [others[0], text], [*others[:3], text, *others[3:]]):
+        encoder.clear_cache()
+        got = encoder.encode(batch)[batch.index(text)]
+        np.testing.assert_array_equal(got, alone)
+
+
 def test_new_batch_size_in_a_bucket_does_not_recompile(encoder):
     n_dev = len(encoder.devices)
 
