@@ -35,15 +35,53 @@ from sc_jax import runtime
 ROUTINGS = ("top", "paper", "official")  # SkSA rules `--routing` can impose at inference
 
 
+FINAL = "final_eval.json"  # <run>/<method>/: the last final evaluation and what it was of
+
+
+def final_evaluation(run: Path, name: str, method, pc, *, episodes: int, seed: int,
+                     skills: tuple[str, ...], replan_every: int, progress: bool = True,
+                     reuse: bool = False, store: bool = True) -> dict:
+    """`sc_jax.evaluation.evaluate_method` of `method` (loaded from `<run>/<name>/kb`).
+
+    `store` keeps the result in `<run>/<name>/final_eval.json` with what it was computed
+    from (knowledge-base version, episodes, seed, skills, chunk execution); `reuse` returns
+    that stored result instead of evaluating again when all of those match (train.py: a
+    method's process evaluates its knowledge base as soon as its stream ends, and the report
+    is written once every method is done).
+    """
+    from sc_jax import evaluation, knowledge
+
+    kb = run / name / "kb"
+    what = {"kb_version": (kb / knowledge.LATEST).read_text().strip(), "episodes": episodes,
+            "seed": seed, "skills": list(skills), "replan_every": replan_every}
+    path = run / name / FINAL
+    if reuse and path.exists():
+        try:
+            stored = json.loads(path.read_text())
+        except (OSError, ValueError):
+            stored = {}
+        if stored.get("of") == what:
+            return stored["final"]
+    final = evaluation.evaluate_method(method, pc, episodes, seed, skills=skills,
+                                       replan_every=replan_every, progress=progress)
+    if store:
+        import train as train_mod
+
+        train_mod.write_json_atomic(path, {"of": what, "final": final})
+    return final
+
+
 def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = None,
                  replan_every: int | None = None, methods: list[str] | None = None,
                  progress: bool = True, skills: tuple[str, ...] | None = None,
-                 routing: str | None = None, embed: str | None = None) -> dict:
+                 routing: str | None = None, embed: str | None = None,
+                 reuse: bool = False) -> dict:
     """Evaluate the final knowledge base of every method of a run; writes the report.
 
     `routing` overrides SkillsCrafter's SkSA rule and `embed` its routing embeddings at
     inference (see the module docstring); the report then goes to `<run>/eval_…/` and only
-    SkillsCrafter is evaluated.
+    SkillsCrafter is evaluated. `reuse`: take a method's stored final evaluation of the same
+    knowledge base and settings (`final_evaluation`) instead of evaluating it again.
     """
     runtime.configure()
     import dataclasses
@@ -92,9 +130,11 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
                   "evaluating what was learned", file=sys.stderr)
         method = train_mod.make_method(name, cfg, params, pc, encoder)
         method.load(run / name / "kb")
-        final = evaluation.evaluate_method(method, pc, episodes, seed,
-                                           skills=tuple(skills or evaluation.SKILL_ORDER),
-                                           replan_every=replan_every, progress=progress)
+        own = routing is None and embed is None  # the run's own routing: stored per method
+        final = final_evaluation(run, name, method, pc, episodes=episodes, seed=seed,
+                                 skills=tuple(skills or evaluation.SKILL_ORDER),
+                                 replan_every=replan_every, progress=progress,
+                                 reuse=reuse and own, store=own)
         sr_gt = {s["skill"]: s["sr_gt"] for s in stages}
         for ow in evaluation.OPEN_WORLD:
             seen = [s["open_world"][ow] for s in stages if "open_world" in s]

@@ -66,6 +66,11 @@ class RunConfig:
     resume: bool = False
     overwrite: bool = False
     final_eval: bool = True
+    # Processes for the methods: with 2, the second method's stream and final evaluation run in
+    # a spawned process beside the first's (the same numbers: every draw has its own key, and
+    # an embedding is a function of its text alone). One process keeps ~1 of the 2 cores busy
+    # (tracing, compiling and small rollout steps are mostly serial); 1 runs them in turn here.
+    workers: int = 2
     eval_skills: tuple[str, ...] = ()  # final evaluation's skills (empty: all 18)
     text_cache: str = "data/text_cache.npz"
     progress: bool = True
@@ -128,7 +133,7 @@ def stream_hash(cfg: RunConfig) -> str:
     """Hash of everything that decides the stream's numbers (not paths, resume, progress)."""
     d = config_dict(cfg)
     for k in ("run", "resume", "overwrite", "progress", "final_eval", "eval_skills",
-              "text_cache"):
+              "text_cache", "workers"):
         d.pop(k, None)
     d["pretrain"].pop("overwrite", None)
     d["pretrain"].pop("progress", None)
@@ -151,6 +156,18 @@ def write_json_atomic(path: Path, obj) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(obj, indent=1, default=float))
     os.replace(tmp, path)
+
+
+def save_progress(run: Path, name: str, state: dict) -> None:
+    """Store `name`'s stage records in `<run>/progress.json`, keeping the other methods' (which
+    another process may be writing: read, update and replace under an exclusive lock)."""
+    import fcntl
+
+    with open(run / ".progress.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        progress = json.loads((run / "progress.json").read_text())
+        progress["methods"][name] = state
+        write_json_atomic(run / "progress.json", progress)
 
 
 def ensure_base(cfg: RunConfig, log: Log):
@@ -201,9 +218,14 @@ def ensure_demos(cfg: RunConfig, log: Log) -> dict:
     return demos
 
 
+METHODS = ("skillscrafter", "seqft")  # what `--methods` can name
+
+
 def make_method(name: str, cfg: RunConfig, params, pc, encoder):
     from sc_jax.methods import SeqFT, SkillsCrafter
 
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
     if name == "skillscrafter":
         return SkillsCrafter(cfg.skillscrafter, pc, params, cfg.train, encoder,
                              progress=cfg.progress)
@@ -213,12 +235,20 @@ def make_method(name: str, cfg: RunConfig, params, pc, encoder):
     raise ValueError(f"unknown method {name!r}; known: skillscrafter, seqft")
 
 
+def stage_key(cfg: RunConfig, method: str, t: int):
+    """The PRNG key of `method`'s stage `t` (0-based) of the stream: its initialisation and
+    training draws. Evaluation episodes use `sc_jax.evaluation.episode_key`."""
+    import jax
+
+    return jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.seed),
+                                                 list(cfg.methods).index(method)), t)
+
+
 def run_stream(cfg: RunConfig, name: str, method, demos: dict, pc, encoder, run: Path,
                progress: dict, log: Log) -> dict:
     """Learn the stream with one method, resuming after its last finished stage."""
-    import jax
-
     import tasks
+    from sc_jax.evaluation import episode_key
     from sc_jax.methods import base
 
     mdir = run / name
@@ -237,20 +267,16 @@ def run_stream(cfg: RunConfig, name: str, method, demos: dict, pc, encoder, run:
         method.load(mdir / "kb")
         print(f"[{name}] resuming after stage {len(done)} ({done[-1]['skill']})",
               file=sys.stderr)
-    root = jax.random.key(cfg.seed)
-    m_index = list(cfg.methods).index(name)
     for t, sid in enumerate(cfg.stream):
         if t < len(done):
             continue
         env = tasks.make(sid)
         t0 = time.perf_counter()
         data = base.stage_data(env, demos[sid], encoder, pc)
-        key = jax.random.fold_in(jax.random.fold_in(root, m_index), t)
-        metrics = method.learn(t, data, key)
+        metrics = method.learn(t, data, stage_key(cfg, name, t))
         train_s = time.perf_counter() - t0
-        ev_key = jax.random.fold_in(jax.random.key(cfg.seed + 1), int(sid[1:]))
-        res, _ = base.evaluate(env, method, ev_key, cfg.episodes, config=pc,
-                               replan_every=cfg.replan_every, upto=t + 1)
+        res, _ = base.evaluate(env, method, episode_key(cfg.seed, sid), cfg.episodes,
+                               config=pc, replan_every=cfg.replan_every, upto=t + 1)
         rec = {"stage": t, "skill": sid, "sr_gt": float(res.success.mean()),
                "train": metrics.get("train", {}), "train_seconds": round(train_s, 1)}
         if cfg.open_world_every and ((t + 1) % cfg.open_world_every == 0
@@ -258,17 +284,15 @@ def run_stream(cfg: RunConfig, name: str, method, demos: dict, pc, encoder, run:
             rec["open_world"] = {}
             for ow in ("S17", "S18"):
                 ow_env = tasks.make(ow)
-                k = jax.random.fold_in(jax.random.key(cfg.seed + 1), int(ow[1:]))
-                r, _ = base.evaluate(ow_env, method, k, cfg.episodes, config=pc,
-                                     replan_every=cfg.replan_every)
+                r, _ = base.evaluate(ow_env, method, episode_key(cfg.seed, ow), cfg.episodes,
+                                     config=pc, replan_every=cfg.replan_every)
                 rec["open_world"][ow] = float(r.success.mean())
         if cfg.success_matrix:
             row = {}
             for s in cfg.stream[: t + 1]:
                 e = tasks.make(s)
-                k = jax.random.fold_in(jax.random.key(cfg.seed + 1), int(s[1:]))
-                r, _ = base.evaluate(e, method, k, cfg.episodes, config=pc,
-                                     replan_every=cfg.replan_every)
+                r, _ = base.evaluate(e, method, episode_key(cfg.seed, s), cfg.episodes,
+                                     config=pc, replan_every=cfg.replan_every)
                 row[s] = float(r.success.mean())
             rec["matrix_row"] = row
         path = method.save(mdir / "kb")
@@ -276,7 +300,7 @@ def run_stream(cfg: RunConfig, name: str, method, demos: dict, pc, encoder, run:
         rec["seconds"] = round(time.perf_counter() - t0, 1)
         rec["maps"] = runtime.map_count()  # memory maps of the process (see sc_jax.runtime)
         done.append(rec)
-        write_json_atomic(run / "progress.json", progress)
+        save_progress(run, name, state)
         log("stage", method=name, **rec)
         released = runtime.relieve_map_pressure(where=f"after {name} stage {t + 1}")
         if released:
@@ -299,6 +323,15 @@ def main(argv: list[str] | None = None) -> int:
 def train(cfg: RunConfig) -> int:
     runtime.configure()
     t_start = time.perf_counter()
+    unknown = [m for m in cfg.methods if m not in METHODS]
+    if unknown or not cfg.methods or len(set(cfg.methods)) < len(cfg.methods):
+        print(f"error: --methods {' '.join(cfg.methods) or '(none)'}: "
+              + (f"unknown method {unknown[0]!r}" if unknown else "empty or repeated")
+              + f"; known: {', '.join(METHODS)}", file=sys.stderr)
+        return 2
+    if cfg.workers < 1:
+        print(f"error: --workers must be at least 1, got {cfg.workers}", file=sys.stderr)
+        return 2
     run = Path(cfg.run)
     prog_path = run / "progress.json"
     h = stream_hash(cfg)
@@ -335,20 +368,91 @@ def train(cfg: RunConfig) -> int:
     # each holds ~1000 memory maps against the kernel's cap (see `sc_jax.runtime`).
     runtime.release_compiled()
     encoder = TextEncoder(cache_path=cfg.text_cache)
-    for name in cfg.methods:
-        method = make_method(name, cfg, params, pc, encoder)
-        run_stream(cfg, name, method, demos, pc, encoder, run, progress, log)
+    names = list(cfg.methods)
+    here, beside = (names[:1], names[1:]) if cfg.workers > 1 else (names, [])
+    workers = []
+    if beside:
+        import multiprocessing
+
+        spawn = multiprocessing.get_context("spawn")
+        for name in beside:
+            print(f"[{name}] learning the stream in a second process (--workers 1: in turn)",
+                  file=sys.stderr, flush=True)
+            proc = spawn.Process(target=_method_process, args=(config_dict(cfg), name),
+                                 name=f"sc-jax {name}")
+            proc.start()
+            workers.append((name, proc))
+    try:
+        for name in here:
+            method = make_method(name, cfg, params, pc, encoder)
+            run_stream(cfg, name, method, demos, pc, encoder, run, progress, log)
+            if cfg.final_eval:
+                _final_evaluation(cfg, name, params, pc, encoder, run)
+        failed = []
+        for name, proc in workers:
+            proc.join()
+            if proc.exitcode:
+                failed.append(f"{name} (exit code {proc.exitcode})")
+    finally:
+        for _, proc in workers:
+            if proc.is_alive():
+                proc.terminate()
+                proc.join()
+    if failed:
+        print(f"error: the stream of {', '.join(failed)} failed (its traceback is above); its "
+              "finished stages are saved: rerun with --resume to continue", file=sys.stderr)
+        return 1
     log("stream_done", seconds=round(time.perf_counter() - t_start, 1))
     if cfg.final_eval:
         import evaluate
 
         evaluate.evaluate_run(run, episodes=cfg.episodes, seed=cfg.seed,
                               replan_every=cfg.replan_every, progress=cfg.progress,
-                              skills=cfg.eval_skills or None)
+                              skills=cfg.eval_skills or None, reuse=True)
     total = time.perf_counter() - t_start
     log("done", seconds=round(total, 1), maps=runtime.map_count())
     print(f"[done] {run} in {total / 60:.1f} min", file=sys.stderr)
     return 0
+
+
+def _final_evaluation(cfg: RunConfig, name: str, params, pc, encoder, run: Path) -> None:
+    """Evaluate `name`'s final knowledge base now (stored for the report, `evaluate.py`).
+
+    As `evaluate.py` does: a fresh method loaded from the saved knowledge base."""
+    import evaluate
+    from sc_jax import evaluation
+
+    method = make_method(name, cfg, params, pc, encoder)
+    method.load(run / name / "kb")
+    final = evaluate.final_evaluation(
+        run, name, method, pc, episodes=cfg.episodes, seed=cfg.seed,
+        skills=tuple(cfg.eval_skills or evaluation.SKILL_ORDER),
+        replan_every=cfg.replan_every, progress=cfg.progress, reuse=True)
+    print(f"[{name}] final evaluation: mean success "
+          f"{sum(r['success'] for r in final.values()) / len(final):.3f} over {len(final)} "
+          "skills", file=sys.stderr, flush=True)
+
+
+def _method_process(cfg_dict: dict, name: str) -> None:
+    """A spawned process's share of `train`: method `name`'s stream and final evaluation.
+
+    The parent has made the base and the demonstrations; this loads them. Progress bars are
+    off (two processes would interleave them); the per-stage lines stay.
+    """
+    runtime.configure()
+    from sc_jax.text import TextEncoder
+
+    cfg = dataclasses.replace(config_from_dict(cfg_dict), progress=False)
+    run = Path(cfg.run)
+    log = Log(run / "log.jsonl")
+    params, pc = ensure_base(cfg, log)
+    demos = ensure_demos(cfg, log)
+    encoder = TextEncoder(cache_path=cfg.text_cache)
+    progress = json.loads((run / "progress.json").read_text())
+    method = make_method(name, cfg, params, pc, encoder)
+    run_stream(cfg, name, method, demos, pc, encoder, run, progress, log)
+    if cfg.final_eval:
+        _final_evaluation(cfg, name, params, pc, encoder, run)
 
 
 if __name__ == "__main__":

@@ -64,11 +64,11 @@ def main(argv=None) -> int:
     from sc_jax import runtime
 
     runtime.configure()
-    import jax
 
     import tasks
     import train as train_mod
     from sc_jax import metrics
+    from sc_jax.evaluation import episode_key
     from sc_jax.methods import base
     from sc_jax.methods.skillscrafter import SkillsCrafter
     from sc_jax.text import TextEncoder
@@ -89,10 +89,11 @@ def main(argv=None) -> int:
     env = tasks.make(args.skill)
     data = base.stage_data(env, demos[args.skill], encoder, pc)
     methods = list(cfg.methods)
-    m_index = methods.index("skillscrafter") if "skillscrafter" in methods else 0
+    if "skillscrafter" not in methods:
+        cfg = dataclasses.replace(cfg, methods=("skillscrafter", *methods))
     # train.py's keys for SkillsCrafter's stage `after + 1` and this skill's SR_gt episodes.
-    key = jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.seed), m_index), args.after)
-    ev_key = jax.random.fold_in(jax.random.key(cfg.seed + 1), int(args.skill[1:]))
+    key = train_mod.stage_key(cfg, "skillscrafter", args.after)
+    ev_key = episode_key(cfg.seed, args.skill)
     fields = {f.name: getattr(cfg.skillscrafter, f.name)
               for f in dataclasses.fields(cfg.skillscrafter)}
     # The run's knowledge base as it was after stage `after` (read only: nothing is saved).

@@ -26,6 +26,13 @@ SKILL_ORDER = tuple(f"S{i}" for i in range(1, 19))
 OPEN_WORLD = ("S17", "S18")
 
 
+def episode_key(seed: int, skill: str) -> jax.Array:
+    """The key of `skill`'s evaluation episodes for a run's `seed`: the same for SR_gt after its
+    stage, the open-world checks during the stream and the final ASR, so that FR compares one
+    policy's success before and after the rest of the stream on the same episodes."""
+    return jax.random.fold_in(jax.random.key(seed), int(skill[1:]))
+
+
 def evaluate_method(method, config: policy_lib.PolicyConfig, episodes: int, seed: int, *,
                     skills: tuple[str, ...] = SKILL_ORDER, replan_every: int = 1,
                     progress: bool = True) -> dict[str, dict]:
@@ -40,7 +47,7 @@ def evaluate_method(method, config: policy_lib.PolicyConfig, episodes: int, seed
     for sid in bar:
         env = tasks.make(sid)
         t0 = time.perf_counter()
-        key = jax.random.fold_in(jax.random.key(seed), int(sid[1:]))
+        key = episode_key(seed, sid)
         res, ctx = base.evaluate(env, method, key, episodes, config=config,
                                  replan_every=replan_every, split="test")
         k = int(res.success.sum())

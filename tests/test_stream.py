@@ -45,9 +45,24 @@ def toy(tmp_path_factory):
                                   batch=16),
         train=dataclasses.replace(train_mod.TrainConfig(), epochs=2, batch_size=64),
         episodes=8, open_world_every=0, success_matrix=True, eval_skills=STREAM,
-        text_cache=str(root / "text_cache.npz"), progress=False)
-    assert train_mod.train(cfg) == 0
+        text_cache=str(root / "text_cache.npz"), progress=False, workers=1)
+    real = base.evaluate
+
+    def recorded(env, method, key, num_episodes, **kw):
+        res, ctx = real(env, method, key, num_episodes, **kw)
+        EVALUATIONS.append({"method": method.name, "skill": env.skill_id,
+                            "upto": kw.get("upto"), "key": np.asarray(jax.random.key_data(key)),
+                            "weights": np.asarray(ctx["weights"]), "success": res.success,
+                            "length": res.length})
+        return res, ctx
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(base, "evaluate", recorded)
+        assert train_mod.train(cfg) == 0
     return cfg, root
+
+
+EVALUATIONS: list[dict] = []  # every `base.evaluate` call of the toy run, in order
 
 
 def _kb_arrays(directory: Path) -> dict:
@@ -102,6 +117,21 @@ def test_toy_stream_runs_end_to_end(toy):
         train_mod.load_run(run / "missing")
 
 
+def test_last_sr_gt_is_the_final_evaluation_of_the_same_policy(toy):
+    """After the last stage nothing changes, so its skill's SR_gt and final ASR must be the same
+    measurement: the same episodes (`evaluation.episode_key`), the same routing weights and the
+    same per-episode outcomes. (Earlier sessions drew SR_gt from another key and without the
+    top floor, which made FR swing on measurement noise.)"""
+    last = STREAM[-1]
+    for name in ("skillscrafter", "seqft"):
+        calls = [c for c in EVALUATIONS if c["method"] == name and c["skill"] == last]
+        sr_gt = [c for c in calls if c["upto"] == len(STREAM)]
+        assert len(sr_gt) == 1 and calls[-1]["upto"] is None  # the final evaluation is last
+        a, b = sr_gt[0], calls[-1]
+        for field in ("key", "weights", "success", "length"):
+            np.testing.assert_array_equal(a[field], b[field], err_msg=f"{name} {field}")
+
+
 def test_evaluate_with_top_routing_writes_aside(toy, monkeypatch):
     import evaluate
 
@@ -134,6 +164,63 @@ def test_evaluate_with_top_routing_writes_aside(toy, monkeypatch):
         evaluate.evaluate_run(run, episodes=8, skills=("S1",), routing="nearest")
     with pytest.raises(ValueError, match="embed"):
         evaluate.evaluate_run(run, episodes=8, skills=("S1",), embed="clip")
+
+
+def test_two_processes_give_the_numbers_of_one(toy):
+    """`workers=2` (Seq-FT's stream and final evaluation in a spawned process) reproduces the
+    in-turn run: every stage record but wall time and memory maps, every final result, every
+    knowledge-base array."""
+    cfg, root = toy
+    par = dataclasses.replace(cfg, run=str(root / "parallel"), workers=2)
+    assert train_mod.train(par) == 0
+    a = json.loads((Path(cfg.run) / "progress.json").read_text())
+    b = json.loads((Path(par.run) / "progress.json").read_text())
+    assert a["stream_hash"] == b["stream_hash"] and set(b["methods"]) == set(cfg.methods)
+    drop = {"seconds", "train_seconds", "maps"}
+    for name in cfg.methods:
+        sa, sb = a["methods"][name]["stages"], b["methods"][name]["stages"]
+        assert len(sa) == len(sb) == len(STREAM)
+        for x, y in zip(sa, sb, strict=True):
+            x, y = ({k: v for k, v in r.items() if k not in drop} for r in (x, y))
+            x["train"].pop("seconds", None)
+            y["train"].pop("seconds", None)
+            assert x == y, name
+        fa = _kb_arrays(Path(cfg.run) / name / "kb")
+        fb = _kb_arrays(Path(par.run) / name / "kb")
+        assert fa.keys() == fb.keys()
+        for k in fa:
+            np.testing.assert_array_equal(fa[k], fb[k], err_msg=f"{name} {k}")
+    ra = json.loads((Path(cfg.run) / "results.json").read_text())
+    rb = json.loads((Path(par.run) / "results.json").read_text())
+    for name in cfg.methods:
+        for sid, r in ra[name]["final"].items():
+            assert {k: v for k, v in r.items() if k != "seconds"} == \
+                {k: v for k, v in rb[name]["final"][sid].items() if k != "seconds"}
+    # Each method's final evaluation was stored by the process that learned it, and the report
+    # reused it (evaluate.final_evaluation) rather than evaluating again.
+    for name in cfg.methods:
+        stored = json.loads((Path(par.run) / name / "final_eval.json").read_text())
+        assert stored["final"] == rb[name]["final"]
+
+
+def test_a_failing_second_process_is_reported_and_keeps_saved_work(toy, monkeypatch, capsys):
+    cfg, root = toy
+    # "broken" is a method only in this process: the spawned one fails to make it.
+    monkeypatch.setattr(train_mod, "METHODS", (*train_mod.METHODS, "broken"))
+    bad = dataclasses.replace(cfg, run=str(root / "bad_worker"), workers=2, stream=("S13",),
+                              methods=("skillscrafter", "broken"), final_eval=False)
+    assert train_mod.train(bad) == 1
+    assert "broken (exit code 1)" in capsys.readouterr().err
+    progress = json.loads((Path(bad.run) / "progress.json").read_text())
+    assert [s["skill"] for s in progress["methods"]["skillscrafter"]["stages"]] == ["S13"]
+
+
+def test_unknown_method_fails_before_any_work(toy, capsys):
+    cfg, root = toy
+    assert train_mod.train(dataclasses.replace(cfg, run=str(root / "typo"),
+                                               methods=("skillscrafter", "seqtf"))) == 2
+    assert "unknown method 'seqtf'" in capsys.readouterr().err
+    assert not (root / "typo").exists()
 
 
 def test_existing_run_needs_resume_or_overwrite(toy):
@@ -227,6 +314,23 @@ def test_weights_flag_applies_its_rule(encoder, rule):
                 row[top] = 0.95
     np.testing.assert_allclose(got[:, franka], w, atol=2e-4)
     assert (got[:, ~franka] == 0).all()
+
+
+def test_sr_gt_routes_by_the_final_evaluations_rule(encoder):
+    """Right after stage t, skills 1…t are every learned skill: SR_gt's routing (`upto` = t)
+    gives the final evaluation's weights, the `official` top floor included."""
+    m = _routing_method(SkillsCrafterConfig(), encoder)  # official weights, floor 0.85
+    env = tasks.make("S17")  # never learned: spread similarities, where the floor acts
+    eps = tasks.sample_episodes(env, jax.random.key(0), 32)
+    final = np.asarray(m.episode_context(env, eps)["weights"])
+    sr_gt = np.asarray(m.episode_context(env, eps, upto=len(m.kb))["weights"])
+    np.testing.assert_array_equal(sr_gt, final)
+    q = m.route_embeddings(env.embodiment.name, eps.instruction)
+    unfloored = m.weights(q, env.embodiment.name, over_all=False)
+    assert (unfloored.max(1) < 0.85).any()  # the floor changes these episodes' weights …
+    np.testing.assert_allclose(final.max(1), np.maximum(unfloored.max(1), 0.95)
+                               * (unfloored.max(1) < 0.85) + unfloored.max(1)
+                               * (unfloored.max(1) >= 0.85), atol=1e-6)  # … as it says
 
 
 def test_top_ablation_is_one_hot(encoder):

@@ -306,7 +306,11 @@ class SkillsCrafter:
             q = np.asarray(observation_embedding(initial_observations(env, episodes)))
         else:
             q = self.route_embeddings(env.embodiment.name, episodes.instruction)
-        w = self.weights(q, env.embodiment.name, upto, over_all=upto is None)
+        # Routing over every skill learned so far is SkSI whether `upto` says so or not: SR_gt
+        # right after stage t (upto = t + 1 = all learned) uses the same rule, top floor
+        # included, as the final evaluation, so FR does not mix in a change of routing rule.
+        over_all = upto is None or upto >= len(self.kb)
+        w = self.weights(q, env.embodiment.name, upto, over_all=over_all)
         padded = np.zeros((w.shape[0], self.cfg.t_max), np.float32)
         padded[:, : w.shape[1]] = w
         return {"instruction": jnp.asarray(instr), "weights": jnp.asarray(padded),
