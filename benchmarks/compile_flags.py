@@ -1,0 +1,124 @@
+"""Cold compile time vs run time of the two rollout programs a skill costs, per XLA flag set.
+
+    python benchmarks/compile_flags.py [--skills S6 S11] [--episodes 200] [--flags "" "--xla_…"]
+
+A clean `make demo` compiles every program once (empty persistent cache): per skill the
+scripted-expert rollout that records demonstrations and the agent's rollout (SR_gt, final
+evaluation). Each flag set runs in a fresh process with its own empty compilation cache; for
+each program it times the first call (trace + compile + run) and the median of `--repeats`
+further calls (run only). Prints one JSON object per (flag set, skill) and a summary whose
+ratios are against the first flag set (the project's default flags), measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _child(skills: list[str], episodes: int, repeats: int) -> None:
+    from sc_jax import runtime
+
+    runtime.configure(cache_dir=os.environ["SC_BENCH_CACHE"])
+    import jax
+    import jax.numpy as jnp
+
+    import tasks
+    from sc_jax import agent
+    from sc_jax import policy as policy_lib
+    from tasks import runner
+
+    pc = policy_lib.PRESETS["default"]
+    params = agent.agent_params(policy_lib.init_params(jax.random.key(0), pc),
+                                policy_lib.init_adapters(jax.random.key(1), pc))
+    for sid in skills:
+        env = tasks.make(sid)
+        out = {"skill": sid}
+        ep = runner.sample_episodes(env, jax.random.key(2), episodes, split="train")
+        expert_ctx = {"variation": jnp.asarray(ep.variation),
+                      "mode": jnp.zeros(episodes, jnp.int32)}
+        agent_ctx = {"instruction": jax.random.normal(jax.random.key(3),
+                                                      (episodes, pc.text_dim))}
+        calls = {
+            "expert_record": lambda: runner.rollout(
+                runner.scripted_policy(env), env, None, episodes, episodes=ep,
+                context=expert_ctx, record=True),
+            "agent": lambda: runner.rollout(
+                agent.make_agent(pc), env, None, episodes, episodes=ep, params=params,
+                context=agent_ctx),
+        }
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            res = call()
+            first = time.perf_counter() - t0
+            runs = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                res = call()
+                runs.append(time.perf_counter() - t0)
+            run = statistics.median(runs)
+            out[name] = {"first_s": round(first, 2), "run_s": round(run, 3),
+                         "compile_s": round(first - run, 2),
+                         "success": float(res.success.mean())}
+        print(json.dumps(out), flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--skills", nargs="+", default=["S6", "S11"])
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--flags", nargs="+",
+                   default=["", "--xla_backend_optimization_level=0",
+                            "--xla_llvm_disable_expensive_passes=true"],
+                   help="extra XLA_FLAGS per flag set; the first is the baseline")
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        _child(args.skills, args.episodes, args.repeats)
+        return 0
+    rows: dict[str, dict] = {}
+    for flags in args.flags:
+        with tempfile.TemporaryDirectory() as cache:
+            env = {**os.environ, "SC_BENCH_CACHE": cache,
+                   "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()}
+            proc = subprocess.run(
+                [sys.executable, __file__, "--child", "--skills", *args.skills,
+                 "--episodes", str(args.episodes), "--repeats", str(args.repeats)],
+                env=env, capture_output=True, text=True)
+            if proc.returncode:
+                print(json.dumps({"flags": flags, "error": proc.stderr[-2000:]}), flush=True)
+                continue
+            for line in proc.stdout.strip().splitlines():
+                row = {"flags": flags, **json.loads(line)}
+                print(json.dumps(row), flush=True)
+                rows.setdefault(flags, {})[row["skill"]] = row
+    base = rows.get(args.flags[0])
+    if base:
+        summary = {}
+        for flags, per in rows.items():
+            tot = {k: sum(per[s][prog][k] for s in per for prog in ("expert_record", "agent"))
+                   for k in ("compile_s", "run_s")}
+            ref = {k: sum(base[s][prog][k] for s in base for prog in ("expert_record", "agent"))
+                   for k in ("compile_s", "run_s")}
+            summary[flags or "(default)"] = {
+                "compile_s": round(tot["compile_s"], 1), "run_s": round(tot["run_s"], 2),
+                "compile_ratio": round(tot["compile_s"] / ref["compile_s"], 3),
+                "run_ratio": round(tot["run_s"] / ref["run_s"], 3)}
+        print(json.dumps({"summary": summary}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
