@@ -13,6 +13,7 @@ ratios are against the first flag set (the project's default flags), measured in
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
@@ -50,12 +51,12 @@ def _child(skills: list[str], episodes: int, repeats: int) -> None:
         agent_ctx = {"instruction": jax.random.normal(jax.random.key(3),
                                                       (episodes, pc.text_dim))}
         calls = {
-            "expert_record": lambda: runner.rollout(
-                runner.scripted_policy(env), env, None, episodes, episodes=ep,
+            "expert_record": functools.partial(
+                runner.rollout, runner.scripted_policy(env), env, None, episodes, episodes=ep,
                 context=expert_ctx, record=True),
-            "agent": lambda: runner.rollout(
-                agent.make_agent(pc), env, None, episodes, episodes=ep, params=params,
-                context=agent_ctx),
+            "agent": functools.partial(
+                runner.rollout, agent.make_agent(pc), env, None, episodes, episodes=ep,
+                params=params, context=agent_ctx),
         }
         for name, call in calls.items():
             t0 = time.perf_counter()

@@ -171,11 +171,17 @@ def test_two_processes_give_the_numbers_of_one(toy):
     in-turn run: every stage record but wall time and memory maps, every final result, every
     knowledge-base array."""
     cfg, root = toy
-    par = dataclasses.replace(cfg, run=str(root / "parallel"), workers=2)
+    par = dataclasses.replace(cfg, run=str(root / "parallel"), workers=2, data=dataclasses.replace(
+        cfg.data, root=str(root / "demos_parallel")))  # the two skills' demos in two processes
     assert train_mod.train(par) == 0
+    for sid in STREAM:
+        da, db = (dataset.load(r, sid) for r in (cfg.data.root, par.data.root))
+        assert da.instruction == db.instruction
+        for k in ("proprio", "objects", "mask", "action", "episode_length", "variation"):
+            np.testing.assert_array_equal(getattr(da, k), getattr(db, k), err_msg=f"{sid} {k}")
     a = json.loads((Path(cfg.run) / "progress.json").read_text())
     b = json.loads((Path(par.run) / "progress.json").read_text())
-    assert a["stream_hash"] == b["stream_hash"] and set(b["methods"]) == set(cfg.methods)
+    assert set(b["methods"]) == set(cfg.methods)
     drop = {"seconds", "train_seconds", "maps"}
     for name in cfg.methods:
         sa, sb = a["methods"][name]["stages"], b["methods"][name]["stages"]
