@@ -183,7 +183,7 @@ def ensure_base(cfg: RunConfig, log: Log):
     out = Path(cfg.pretrain.out)
     if not checkpoint.exists(out):
         print(f"[base] pretraining the frozen base into {out} …", file=sys.stderr)
-        summary = pretrain(cfg.pretrain)
+        summary = pretrain(cfg.pretrain, workers=cfg.workers)
         log("pretrain", **summary)
     params, pc, meta = load_base(out, cfg.pretrain.policy)
     stored = meta["config"].get("pretrain", {})

@@ -11,8 +11,11 @@ also read the privileged `state.data` / `state.info`.
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import os
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
@@ -176,6 +179,46 @@ def _compiled(env: SkillEnv, policy: Policy, max_steps: int, record: bool):
     return jax.jit(batched)
 
 
+def lock_dir(cache: str | Path) -> Path:
+    """Where `_first_call_lock` keeps its lock files: beside the cache directory (not in it,
+    which belongs to JAX)."""
+    cache = Path(cache)
+    return cache.with_name(cache.name + ".locks")
+
+
+_called: set = set()  # (program, argument shapes) this process has already run
+
+
+@contextlib.contextmanager
+def _first_call_lock(skill_id: str, fn, args):
+    """Across processes sharing the persistent compilation cache, one compiles a skill's
+    rollout program at a time, the first call of each program holding an exclusive lock.
+
+    `train.py --workers 2` runs two methods' streams side by side, in step: without the lock
+    both compile the same rollouts at once (a policy rollout costs 20–50 s of compile, and two
+    compiles on 2 cores take as long as the stage saved). With it the second process waits,
+    then loads the program from the cache (measured by `make demo`'s stage times). Calls after
+    the first, and processes without a cache directory, do not lock.
+    """
+    sig = (id(fn), tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(args)
+                         if hasattr(x, "shape")))
+    cache = jax.config.jax_compilation_cache_dir
+    if sig in _called or not cache:
+        yield
+        return
+    import fcntl
+
+    locks = lock_dir(cache)
+    locks.mkdir(parents=True, exist_ok=True)
+    fd = os.open(locks / f"rollout-{skill_id}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+        _called.add(sig)
+    finally:
+        os.close(fd)  # releases the lock
+
+
 def rollout(
     policy: Policy,
     skill: SkillEnv,
@@ -225,7 +268,8 @@ def rollout(
         model = _replicated(skill, mesh)
         params = jax.device_put(params, rep)
     fn = _compiled(skill, policy, max_steps, record)
-    out = fn(model, params, context, keys, *args)
+    with _first_call_lock(skill.skill_id, fn, (params, context, keys, *args)):
+        out = fn(model, params, context, keys, *args)
     out = jax.device_get(out)
     return RolloutResult(
         success=np.asarray(out["success"]),
