@@ -219,26 +219,15 @@ def ensure_demos(cfg: RunConfig, log: Log) -> dict:
                    else err)
             print(f"[demos] {sid}: generating {want} episodes ({why})", file=sys.stderr)
             missing.append(sid)
-    jobs = [(sid, wants[sid], cfg.data.root, cfg.data.seed, cfg.data.batch) for sid in missing]
-    if cfg.workers > 1 and len(jobs) > 1:
-        # Each skill's demonstrations depend on its own seed only, so the skills are generated
-        # by `workers` processes at once: one keeps ~1.3 of the 2 cores busy (generating is
-        # mostly tracing and compiling its rollout). The datasets are the same either way.
-        import concurrent.futures as cf
-        import multiprocessing
-
-        with cf.ProcessPoolExecutor(cfg.workers, mp_context=multiprocessing.get_context(
-                "spawn"), initializer=runtime.configure) as pool:
-            futures = {pool.submit(generate.generate_skill, *job, progress=False): job[0]
-                       for job in jobs}
-            for fut in cf.as_completed(futures):
-                stats = fut.result()  # a failed skill raises here, with its traceback
-                print(f"[demos] {stats['skill']}: {stats['episodes']} episodes in "
-                      f"{stats['seconds']:.0f} s", file=sys.stderr, flush=True)
-                log("demos", **stats)
-    else:
-        for job in jobs:
-            log("demos", **generate.generate_skill(*job, progress=cfg.progress))
+    # Each skill's demonstrations depend on its own seed only: `workers` processes generate
+    # them at once (`tasks.generate.in_processes`); the datasets are the same either way.
+    bars = cfg.progress and (cfg.workers <= 1 or len(missing) <= 1)
+    jobs = [(sid, wants[sid], cfg.data.root, cfg.data.seed, cfg.data.batch, bars)
+            for sid in missing]
+    for stats in generate.in_processes(generate.generate_skill, jobs, cfg.workers):
+        print(f"[demos] {stats['skill']}: {stats['episodes']} episodes in "
+              f"{stats['seconds']:.0f} s", file=sys.stderr, flush=True)
+        log("demos", **stats)
     return {sid: dataset.first_episodes(dataset.load(cfg.data.root, ids[sid]), wants[sid])
             for sid in cfg.stream}
 

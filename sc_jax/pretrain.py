@@ -97,22 +97,13 @@ def ensure_primitive_data(cfg: PretrainConfig, progress: bool = True,
                 print(f"generating {p.skill_id} ({p.scene}/{p.embodiment}): {why}",
                       file=sys.stderr)
             missing.append(p.skill_id)
+    from tasks import generate
+
     t0 = time.time()
-    jobs = [(sid, cfg.episodes, cfg.seed, cfg.data_dir) for sid in missing]
-    if workers > 1 and len(jobs) > 1:
-        import concurrent.futures as cf
-        import multiprocessing
-
-        from sc_jax import runtime
-
-        with cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                    initializer=runtime.configure) as pool:
-            futures = [pool.submit(_generate_primitive, *job, False) for job in jobs]
-            for fut in cf.as_completed(futures):
-                fut.result()  # a failed primitive raises here, with its traceback
-    else:
-        for job in jobs:
-            _generate_primitive(*job, progress)
+    jobs = [(sid, cfg.episodes, cfg.seed, cfg.data_dir, progress and workers <= 1)
+            for sid in missing]
+    for _ in generate.in_processes(_generate_primitive, jobs, workers):
+        pass
     seconds = time.time() - t0 if jobs else 0.0
     return [dataset.load(cfg.data_dir, p.skill_id) for p in prim.PRIMITIVES], seconds
 

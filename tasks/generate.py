@@ -71,6 +71,29 @@ def generate_demos(env, num_episodes: int, seed: int = 0, batch: int = 256,
     return arrays, lens_all, np.concatenate(variations), instructions, stats
 
 
+def in_processes(fn, jobs: list[tuple], workers: int):
+    """`fn(*job)` for every job, by `workers` spawned processes at once; yields the results as
+    they finish (a failed job raises here, with its traceback, after the running ones end).
+
+    For generation: each skill's demonstrations depend on its own seed only, and one process
+    keeps ~1.3 of the 2 cores busy (generating is mostly tracing and compiling its rollout).
+    `workers` ≤ 1 or a single job runs in this process, in order.
+    """
+    if workers <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            yield fn(*job)
+        return
+    import concurrent.futures as cf
+    import multiprocessing
+
+    from sc_jax import runtime
+
+    with cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                initializer=runtime.configure) as pool:
+        for fut in cf.as_completed([pool.submit(fn, *job) for job in jobs]):
+            yield fut.result()
+
+
 def generate_skill(skill: str, episodes: int, out: str = DEFAULT_OUT, seed: int = 0,
                    batch: int = 256, progress: bool = True) -> dict:
     """Generate and write one skill's dataset; returns its statistics."""
