@@ -45,7 +45,7 @@ def toy(tmp_path_factory):
                                   batch=16),
         train=dataclasses.replace(train_mod.TrainConfig(), epochs=2, batch_size=64),
         episodes=8, open_world_every=0, success_matrix=True, eval_skills=STREAM,
-        text_cache=str(root / "text_cache.npz"), progress=False, workers=1)
+        text_cache=str(root / "text_cache.npz"), progress=False, workers=1, method_processes=1)
     real = base.evaluate
 
     def recorded(env, method, key, num_episodes, **kw):
