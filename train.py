@@ -250,10 +250,8 @@ def make_method(name: str, cfg: RunConfig, params, pc, encoder):
     if name == "skillscrafter":
         return SkillsCrafter(cfg.skillscrafter, pc, params, cfg.train, encoder,
                              progress=cfg.progress)
-    if name == "seqft":
-        return SeqFT(pc, params, cfg.train, encoder, t_max=cfg.skillscrafter.t_max,
-                     progress=cfg.progress)
-    raise ValueError(f"unknown method {name!r}; known: skillscrafter, seqft")
+    return SeqFT(pc, params, cfg.train, encoder, t_max=cfg.skillscrafter.t_max,
+                 progress=cfg.progress)
 
 
 def stage_key(cfg: RunConfig, method: str, t: int):

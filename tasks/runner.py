@@ -194,9 +194,9 @@ def _first_call_lock(skill_id: str, fn, args):
     """Across processes sharing the persistent compilation cache, one compiles a skill's
     rollout program at a time, the first call of each program holding an exclusive lock.
 
-    `train.py --workers 2` runs two methods' streams side by side, in step: without the lock
-    both compile the same rollouts at once (a policy rollout costs 20–50 s of compile, and two
-    compiles on 2 cores take as long as the stage saved). With it the second process waits,
+    `train.py --method-processes 2` runs two methods' streams side by side, in step: without
+    the lock both compile the same rollouts at once (a policy rollout costs 20–50 s of compile,
+    and two compiles on 2 cores take as long as the stage saved). With it the second process waits,
     then loads the program from the cache (measured by `make demo`'s stage times). Calls after
     the first, and processes without a cache directory, do not lock.
     """
