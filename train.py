@@ -290,10 +290,10 @@ def run_stream(cfg: RunConfig, name: str, method, demos: dict, pc, encoder, run:
         if t < len(done):
             continue
         env = tasks.make(sid)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), runtime.compile_clock()
         data = base.stage_data(env, demos[sid], encoder, pc)
         metrics = method.learn(t, data, stage_key(cfg, name, t))
-        train_s = time.perf_counter() - t0
+        train_s, c1 = time.perf_counter() - t0, runtime.compile_clock()
         res, _ = base.evaluate(env, method, episode_key(cfg.seed, sid), cfg.episodes,
                                config=pc, replan_every=cfg.replan_every, upto=t + 1)
         rec = {"stage": t, "skill": sid, "sr_gt": float(res.success.mean()),
@@ -317,6 +317,10 @@ def run_stream(cfg: RunConfig, name: str, method, demos: dict, pc, encoder, run:
         path = method.save(mdir / "kb")
         rec["kb_version"] = path.name
         rec["seconds"] = round(time.perf_counter() - t0, 1)
+        # Of those seconds, JAX's tracing, lowering and compiling (or cache loading), for the
+        # training and for the evaluations (`sc_jax.runtime.compile_clock`).
+        rec["compile"] = {"train": runtime.compile_delta(c0, c1),
+                          "eval": runtime.compile_delta(c1)}
         rec["maps"] = runtime.map_count()  # memory maps of the process (see sc_jax.runtime)
         done.append(rec)
         save_progress(run, name, state)

@@ -46,7 +46,7 @@ def evaluate_method(method, config: policy_lib.PolicyConfig, episodes: int, seed
                leave=False)
     for sid in bar:
         env = tasks.make(sid)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), runtime.compile_clock()
         key = episode_key(seed, sid)
         res, ctx = base.evaluate(env, method, key, episodes, config=config,
                                  replan_every=replan_every, split="test")
@@ -57,7 +57,8 @@ def evaluate_method(method, config: policy_lib.PolicyConfig, episodes: int, seed
                     "mean_length": float(res.length.mean()),
                     "weights_mean": np.asarray(ctx["weights"]).mean(0).tolist(),
                     "top_skill": np.asarray(ctx["skill"]).tolist(),
-                    "seconds": round(time.perf_counter() - t0, 2)}
+                    "seconds": round(time.perf_counter() - t0, 2),
+                    "compile": runtime.compile_delta(c0)}
         bar.set_postfix(skill=sid, success=f"{k / episodes:.2f}")
         released = runtime.relieve_map_pressure(where=f"after evaluating {sid}")
         if released:

@@ -130,3 +130,55 @@ def _backend_initialised() -> bool:
         return bool(xla_bridge._backends)  # noqa: SLF001 - no public query exists
     except Exception:  # pragma: no cover - internal layout changed
         return True
+
+
+# ----- where compile time goes ------------------------------------------------------------------
+# JAX reports, through `jax.monitoring`, the seconds it spends turning a jitted call into a
+# program: tracing to a jaxpr, lowering to StableHLO, and the backend step (an XLA compile, or
+# a load from the persistent cache: a hit still traces and lowers first, to form the key).
+_COMPILE_EVENTS = {
+    "/jax/core/compile/jaxpr_trace_duration": "trace_s",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+    "/jax/core/compile/backend_compile_duration": "backend_s",
+    "/jax/compilation_cache/cache_retrieval_time_sec": "cache_load_s",
+}
+_compile_totals = {"trace_s": 0.0, "lower_s": 0.0, "backend_s": 0.0, "cache_load_s": 0.0,
+                   "programs": 0, "cache_hits": 0}
+_clock_on = False
+
+
+def _on_duration(event: str, duration: float, **_) -> None:
+    key = _COMPILE_EVENTS.get(event)
+    if key is not None:
+        _compile_totals[key] += duration
+        if key == "backend_s":
+            _compile_totals["programs"] += 1
+
+
+def _on_event(event: str, **_) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _compile_totals["cache_hits"] += 1
+
+
+def compile_clock() -> dict:
+    """This process's compile accounting so far: seconds spent tracing (`trace_s`), lowering
+    (`lower_s`) and in the backend (`backend_s`: XLA compiles plus persistent-cache loads, of
+    which `cache_load_s` reading the cache), the number of backend programs (`programs`) and of
+    those loaded from the persistent cache (`cache_hits`). The first call starts the clock;
+    `compile_delta(before)` is the account of what ran since `before`."""
+    global _clock_on
+    if not _clock_on:
+        import jax.monitoring
+
+        jax.monitoring.register_event_duration_secs_listener(_on_duration)
+        jax.monitoring.register_event_listener(_on_event)
+        _clock_on = True
+    return dict(_compile_totals)
+
+
+def compile_delta(before: dict, after: dict | None = None) -> dict:
+    """The compile account between two `compile_clock()` readings (`after` defaults to now;
+    seconds rounded to 0.1)."""
+    now = compile_clock() if after is None else after
+    return {k: (round(now[k] - before[k], 1) if k.endswith("_s") else now[k] - before[k])
+            for k in now}

@@ -98,12 +98,15 @@ def generate_skill(skill: str, episodes: int, out: str = DEFAULT_OUT, seed: int 
                    batch: int = 256, progress: bool = True) -> dict:
     """Generate and write one skill's dataset; returns its statistics."""
     import tasks
+    from sc_jax import runtime
     from tasks import dataset
     from tasks.embodiment import describe
 
     env = tasks.make(skill)
+    c0 = runtime.compile_clock()
     arrays, lens, var, instr, stats = generate_demos(env, episodes, seed, batch,
                                                      progress=progress)
+    compile_s = runtime.compile_delta(c0)
     if stats["episodes"] < episodes:
         print(f"warning: {env.skill_id}: only {stats['episodes']} of {episodes} episodes "
               f"succeeded in {stats['attempted']} attempts", file=sys.stderr)
@@ -113,6 +116,7 @@ def generate_skill(skill: str, episodes: int, out: str = DEFAULT_OUT, seed: int 
     path = dataset.write(out, env.skill_id, arrays, lens, var, instr, meta)
     stats["path"] = str(path)
     stats["skill"] = env.skill_id
+    stats["compile"] = compile_s  # of `seconds`: tracing, lowering, compiling (not stored)
     return stats
 
 

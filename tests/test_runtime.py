@@ -1,10 +1,12 @@
-"""`sc_jax.runtime`: the memory-map guard that keeps long runs under `vm.max_map_count`."""
+"""`sc_jax.runtime`: the memory-map guard that keeps long runs under `vm.max_map_count`, and the
+compile clock."""
 
 import mmap
 import sys
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from sc_jax import runtime
@@ -66,3 +68,43 @@ def test_relieve_map_pressure_is_a_no_op_when_counts_are_unknown(monkeypatch):
     assert runtime.relieve_map_pressure(0.0) is None
     f(jnp.ones(2))
     assert len(traces) == 1
+
+
+def test_compile_clock_counts_each_new_program_once():
+    f = jax.jit(lambda x: jnp.tanh(x) * 3.0 + x.sum())
+    x = np.arange(7.0, dtype=np.float32)  # a host array: making it compiles nothing
+    before = runtime.compile_clock()
+    f(x).block_until_ready()
+    first = runtime.compile_delta(before)
+    assert first["programs"] == 1 and first["trace_s"] >= 0 and first["backend_s"] > 0
+    again = runtime.compile_clock()
+    f(x).block_until_ready()  # the same shapes: no trace, no compile
+    assert runtime.compile_delta(again) == {k: 0 for k in first}
+    f(np.arange(5.0, dtype=np.float32)).block_until_ready()  # a new shape: one more program
+    assert runtime.compile_delta(again)["programs"] == 1
+
+
+_CACHED_CALL = """
+import sys, json
+from sc_jax import runtime
+runtime.configure(host_devices=1, cache_dir=sys.argv[1])
+import jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+before = runtime.compile_clock()
+jax.jit(lambda x: jnp.cos(x) @ x.T)(np.ones((8, 8), np.float32)).block_until_ready()
+print(json.dumps(runtime.compile_delta(before)))
+"""
+
+
+def test_compile_clock_sees_persistent_cache_loads(tmp_path):
+    import json
+    import subprocess
+
+    def call():
+        out = subprocess.run([sys.executable, "-c", _CACHED_CALL, str(tmp_path / "cache")],
+                             capture_output=True, text=True, check=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    cold, warm = call(), call()  # two fresh processes sharing one cache directory
+    assert cold["programs"] == warm["programs"] == 1
+    assert cold["cache_hits"] == 0 and warm["cache_hits"] == 1

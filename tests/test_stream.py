@@ -184,7 +184,7 @@ def test_two_processes_give_the_numbers_of_one(toy):
     a = json.loads((Path(cfg.run) / "progress.json").read_text())
     b = json.loads((Path(par.run) / "progress.json").read_text())
     assert set(b["methods"]) == set(cfg.methods)
-    drop = {"seconds", "train_seconds", "maps"}
+    drop = {"seconds", "train_seconds", "maps", "compile"}  # wall and compile time, maps
     for name in cfg.methods:
         sa, sb = a["methods"][name]["stages"], b["methods"][name]["stages"]
         assert len(sa) == len(sb) == len(STREAM)
@@ -202,8 +202,9 @@ def test_two_processes_give_the_numbers_of_one(toy):
     rb = json.loads((Path(par.run) / "results.json").read_text())
     for name in cfg.methods:
         for sid, r in ra[name]["final"].items():
-            assert {k: v for k, v in r.items() if k != "seconds"} == \
-                {k: v for k, v in rb[name]["final"][sid].items() if k != "seconds"}
+            timing = ("seconds", "compile")
+            assert {k: v for k, v in r.items() if k not in timing} == \
+                {k: v for k, v in rb[name]["final"][sid].items() if k not in timing}
     # Each method's final evaluation was stored by the process that learned it, and the report
     # reused it (evaluate.final_evaluation) rather than evaluating again.
     for name in cfg.methods:
