@@ -116,6 +116,42 @@ def _pct(x: float | None) -> str:
     return f if f == "n/a" else f + "%"
 
 
+def _compile_s(c: dict) -> float:
+    return c["trace_s"] + c["lower_s"] + c["backend_s"]
+
+
+def time_account(r: dict) -> dict | None:
+    """Where one method's time went, from its stage records and final evaluation entries:
+    seconds of training, of the stage evaluations (SR_gt, open world, success matrix) and of
+    the final evaluation, each with the part JAX spent compiling (tracing, lowering, XLA
+    compile or persistent-cache load; `sc_jax.runtime.compile_clock`), and how many programs
+    were compiled and how many loaded from the cache. None for runs made before the clock."""
+    stages = r.get("stages", [])
+    final = list(r.get("final", {}).values())
+    if not stages or not all("compile" in s for s in stages):
+        return None
+    acc = {"train": [0.0, 0.0], "stage_eval": [0.0, 0.0], "final_eval": [0.0, 0.0]}
+    programs = hits = 0
+    for s in stages:
+        acc["train"][0] += s["train_seconds"]
+        acc["train"][1] += _compile_s(s["compile"]["train"])
+        acc["stage_eval"][0] += s["seconds"] - s["train_seconds"]
+        acc["stage_eval"][1] += _compile_s(s["compile"]["eval"])
+        for part in s["compile"].values():
+            programs += part["programs"]
+            hits += part["cache_hits"]
+    for f in final:
+        if "compile" in f:
+            acc["final_eval"][0] += f["seconds"]
+            acc["final_eval"][1] += _compile_s(f["compile"])
+            programs += f["compile"]["programs"]
+            hits += f["compile"]["cache_hits"]
+    out = {k: {"seconds": round(v[0], 1), "compile_seconds": round(v[1], 1)}
+           for k, v in acc.items()}
+    out["programs"] = {"compiled": programs - hits, "cache_loaded": hits}
+    return out
+
+
 def markdown(results: dict[str, dict]) -> str:
     """Tables 1–2 of the paper (ASR, FR) over methods, then per-method detail."""
     skills = [s for s in SKILL_ORDER if any(s in r["summary"]["per_skill"] for r in
@@ -154,6 +190,20 @@ def markdown(results: dict[str, dict]) -> str:
         extra.append(f"mean ASR S1–S16 {_pct(m['asr_mean_stream'])}, "
                      f"mean FR S1–S16 {_pct(m['fr_mean_stream'])}")
         lines += [""] + [f"- {e}" for e in extra]
+    accounts = {name: time_account(r) for name, r in results.items()}
+    if any(accounts.values()):
+        lines += ["", "### Where the time went (minutes; compiling = tracing, lowering, XLA "
+                  "compile or cache load)", "",
+                  "| Method | training | of it compiling | stage evaluations | of it compiling "
+                  "| final evaluation | of it compiling | programs compiled / cache-loaded |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for name, a in accounts.items():
+            if a is None:
+                continue
+            cells = [f"{a[k]['seconds'] / 60:.1f} | {a[k]['compile_seconds'] / 60:.1f}"
+                     for k in ("train", "stage_eval", "final_eval")]
+            lines.append(f"| {name} | " + " | ".join(cells)
+                         + f" | {a['programs']['compiled']} / {a['programs']['cache_loaded']} |")
     return "\n".join(lines) + "\n"
 
 

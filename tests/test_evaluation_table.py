@@ -23,3 +23,35 @@ def test_markdown_rows_and_missing_values():
     md = evaluation.markdown({"m": _result(ps, math.nan)})
     assert "held-out phrasings): n/a\n" in md
     assert "mean ASR S1–S16 n/a, mean FR S1–S16 n/a" in md and "n/a%" not in md
+
+
+def _clock(trace, lower, backend, programs, hits):
+    return {"trace_s": trace, "lower_s": lower, "backend_s": backend, "cache_load_s": 0.0,
+            "programs": programs, "cache_hits": hits}
+
+
+def test_time_account_adds_stage_and_final_times():
+    stages = [
+        {"train_seconds": 30.0, "seconds": 75.0,
+         "compile": {"train": _clock(1.0, 0.5, 4.0, 2, 0), "eval": _clock(6.0, 3.0, 25.0, 1, 0)}},
+        {"train_seconds": 20.0, "seconds": 33.0,
+         "compile": {"train": _clock(0.0, 0.0, 0.0, 0, 0), "eval": _clock(5.0, 2.0, 3.0, 1, 1)}},
+    ]
+    final = {"S1": {"seconds": 13.0, "compile": _clock(0.0, 0.0, 0.0, 0, 0)},
+             "S2": {"seconds": 40.0, "compile": _clock(5.0, 2.0, 21.0, 1, 0)}}
+    a = evaluation.time_account({"stages": stages, "final": final})
+    # By hand: training 30 + 20 s, of it compiling 1 + 0.5 + 4; stage evaluations (75 − 30) +
+    # (33 − 20) s, of it 6 + 3 + 25 + 5 + 2 + 3; final 13 + 40 s, of it 5 + 2 + 21; programs
+    # 2 + 1 + 1 + 1 = 5 of which 1 from the cache.
+    assert a["train"] == {"seconds": 50.0, "compile_seconds": 5.5}
+    assert a["stage_eval"] == {"seconds": 58.0, "compile_seconds": 44.0}
+    assert a["final_eval"] == {"seconds": 53.0, "compile_seconds": 28.0}
+    assert a["programs"] == {"compiled": 4, "cache_loaded": 1}
+    ps = {"S1": {"asr": 0.5, "ci95": (0.43, 0.57), "sr_gt": 0.6, "fr": 1 / 6}}
+    md = evaluation.markdown({"m": {**_result(ps, 1.0), "stages": stages, "final": final}})
+    assert "| m | 0.8 | 0.1 | 1.0 | 0.7 | 0.9 | 0.5 | 4 / 1 |" in md
+    # A run made before the compile clock has no such table.
+    old = [{k: v for k, v in s.items() if k != "compile"} for s in stages]
+    assert evaluation.time_account({"stages": old, "final": final}) is None
+    assert "Where the time went" not in evaluation.markdown(
+        {"m": {**_result(ps, 1.0), "stages": old, "final": final}})
