@@ -55,6 +55,9 @@ class DataConfig:
     real_episodes: int = 100  # per UR5 ("real-world") skill
     seed: int = 0
     batch: int = 256  # vmapped episodes per generation batch
+    # DART noise injection (`tasks.generate`): σ of the Gaussian on the executed arm commands
+    # while the labels stay the expert's; 0 records the expert's own trajectories.
+    action_noise: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -150,6 +153,8 @@ def stream_hash(cfg: RunConfig) -> str:
         d.pop(k, None)
     d["pretrain"].pop("overwrite", None)
     d["pretrain"].pop("progress", None)
+    if not d["data"].get("action_noise"):  # added later: runs made before it hash as they did
+        d["data"].pop("action_noise", None)
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -204,6 +209,17 @@ def ensure_base(cfg: RunConfig, log: Log):
     return params, pc
 
 
+def demos_unfit(meta: dict, episodes: int, want: int, data: DataConfig) -> str | None:
+    """Why a stored dataset (`meta`, `episodes`) cannot serve as `want` demonstrations made as
+    `data` says (too few, another seed, another action noise), or None if it can. Datasets
+    written before the action-noise option hold the expert's own trajectories (σ = 0)."""
+    noise = meta.get("action_noise", 0.0)
+    if episodes < want or meta.get("seed") != data.seed or noise != data.action_noise:
+        return (f"has {episodes} episodes (seed {meta.get('seed')}, action noise {noise}), "
+                f"need {want} (seed {data.seed}, action noise {data.action_noise})")
+    return None
+
+
 def ensure_demos(cfg: RunConfig, log: Log) -> dict:
     import tasks
     from tasks import dataset, generate
@@ -217,10 +233,9 @@ def ensure_demos(cfg: RunConfig, log: Log) -> dict:
         wants[sid] = want
         try:
             d = dataset.load(cfg.data.root, env.skill_id)
-            if d.num_episodes < want or d.meta.get("seed") != cfg.data.seed:
-                raise dataset.DatasetError(f"has {d.num_episodes} episodes (seed "
-                                           f"{d.meta.get('seed')}), need {want} (seed "
-                                           f"{cfg.data.seed})")
+            why = demos_unfit(d.meta, d.num_episodes, want, cfg.data)
+            if why:
+                raise dataset.DatasetError(why)
         except dataset.DatasetError as err:
             why = (f"none in {cfg.data.root}" if isinstance(err, dataset.DatasetMissing)
                    else err)
@@ -229,8 +244,8 @@ def ensure_demos(cfg: RunConfig, log: Log) -> dict:
     # Each skill's demonstrations depend on its own seed only: `workers` processes generate
     # them at once (`tasks.generate.in_processes`); the datasets are the same either way.
     bars = cfg.progress and (cfg.workers <= 1 or len(missing) <= 1)
-    jobs = [(sid, wants[sid], cfg.data.root, cfg.data.seed, cfg.data.batch, bars)
-            for sid in missing]
+    jobs = [(sid, wants[sid], cfg.data.root, cfg.data.seed, cfg.data.batch, bars,
+             cfg.data.action_noise) for sid in missing]
     for stats in generate.in_processes(generate.generate_skill, jobs, cfg.workers):
         print(f"[demos] {stats['skill']}: {stats['episodes']} episodes in "
               f"{stats['seconds']:.0f} s", file=sys.stderr, flush=True)

@@ -19,8 +19,12 @@ DEFAULT_OUT = "data/demos"
 
 def generate_demos(env, num_episodes: int, seed: int = 0, batch: int = 256,
                    max_steps: int | None = None, progress: bool = True,
-                   max_attempts: int | None = None):
+                   max_attempts: int | None = None, action_noise: float = 0.0):
     """Collect `num_episodes` successful expert episodes of `env`.
+
+    `action_noise` σ > 0: DART-style noise injection (`tasks.runner.rollout`): the executed arm
+    commands are the expert's plus N(0, σ²) and the recorded labels the expert's own, so the
+    demonstrations visit states off the expert's path with the expert's correction as label.
 
     Returns `(arrays, episode_length, variation, instructions, stats)`; `arrays` holds the rows
     of `tasks.dataset` (`proprio`, `objects`, `mask`, `action`).
@@ -46,6 +50,8 @@ def generate_demos(env, num_episodes: int, seed: int = 0, batch: int = 256,
         key, k = jax.random.split(key)
         ep = runner.sample_episodes(env, k, batch, split="train")
         ctx = {"variation": jnp.asarray(ep.variation), "mode": jnp.zeros(batch, jnp.int32)}
+        if action_noise > 0:  # σ = 0 keeps the noise-free program (and its data) unchanged
+            ctx["action_noise"] = jnp.full(batch, action_noise, jnp.float32)
         res = runner.rollout(policy, env, k, batch, max_steps, episodes=ep, context=ctx,
                              record=True)
         ok = res.success & ~res.nan
@@ -95,7 +101,7 @@ def in_processes(fn, jobs: list[tuple], workers: int):
 
 
 def generate_skill(skill: str, episodes: int, out: str = DEFAULT_OUT, seed: int = 0,
-                   batch: int = 256, progress: bool = True) -> dict:
+                   batch: int = 256, progress: bool = True, action_noise: float = 0.0) -> dict:
     """Generate and write one skill's dataset; returns its statistics."""
     import tasks
     from sc_jax import runtime
@@ -105,14 +111,16 @@ def generate_skill(skill: str, episodes: int, out: str = DEFAULT_OUT, seed: int 
     env = tasks.make(skill)
     c0 = runtime.compile_clock()
     arrays, lens, var, instr, stats = generate_demos(env, episodes, seed, batch,
-                                                     progress=progress)
+                                                     progress=progress,
+                                                     action_noise=action_noise)
     compile_s = runtime.compile_delta(c0)
     if stats["episodes"] < episodes:
         print(f"warning: {env.skill_id}: only {stats['episodes']} of {episodes} episodes "
               f"succeeded in {stats['attempted']} attempts", file=sys.stderr)
     meta = {"name": env.name, "embodiment": env.embodiment.name, "seed": seed,
             "max_steps": env.max_episode_steps, "variation_keys": [v.key for v in env.variations],
-            "embodiment_config": describe(env.embodiment), **stats}
+            "embodiment_config": describe(env.embodiment), "action_noise": action_noise,
+            **stats}
     path = dataset.write(out, env.skill_id, arrays, lens, var, instr, meta)
     stats["path"] = str(path)
     stats["skill"] = env.skill_id
@@ -130,8 +138,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=DEFAULT_OUT, help=f"dataset root (default {DEFAULT_OUT})")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch", type=int, default=256, help="episodes per vmapped batch")
+    p.add_argument("--action-noise", type=float, default=0.0, metavar="SIGMA",
+                   help="DART noise injection: σ of the Gaussian added to the executed arm "
+                        "commands (labels stay the expert's; default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
+    if args.action_noise < 0:
+        p.error("--action-noise must be ≥ 0")
 
     from sc_jax import runtime
 
@@ -146,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     for s in skills:
         stats = generate_skill(s, args.episodes, args.out, args.seed, args.batch,
-                               progress=not args.quiet)
+                               progress=not args.quiet, action_noise=args.action_noise)
         print(json.dumps(stats))
         runtime.relieve_map_pressure(where=f"after {s}")
     print(json.dumps({"total_seconds": round(time.time() - t0, 1), "skills": len(skills)}))

@@ -158,6 +158,11 @@ def _compiled(env: SkillEnv, policy: Policy, max_steps: int, record: bool):
             state, _, t, _, _ = c
             return (t < max_steps) & ~state.done
 
+        # DART-style noise injection (Laskey et al. 2017): with `context["action_noise"]` (σ
+        # per episode) the arm commands executed are the policy's plus N(0, σ²) (the gripper
+        # command is not perturbed), and the recorded action is the policy's own.
+        noise = context.get("action_noise") if isinstance(context, dict) else None
+
         def body(c):
             state, carry, t, k, buf = c
             k, k_act = jax.random.split(k)
@@ -165,7 +170,11 @@ def _compiled(env: SkillEnv, policy: Policy, max_steps: int, record: bool):
             if record:
                 buf = {"obs": jax.tree.map(lambda b, x: b.at[t].set(x), buf["obs"], state.obs),
                        "action": buf["action"].at[t].set(action)}
-            return env._step(model, state, action), carry, t + 1, k, buf
+            executed = action
+            if noise is not None:
+                eps = noise * jax.random.normal(jax.random.fold_in(k_act, 1), action.shape)
+                executed = action + eps.at[-1].set(0.0)
+            return env._step(model, state, executed), carry, t + 1, k, buf
 
         final, _, length, _, buf = jax.lax.while_loop(
             cond, body, (state, carry, jnp.zeros((), jnp.int32), k_run, buf))

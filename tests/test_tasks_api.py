@@ -140,3 +140,43 @@ def test_sample_episodes_balanced_and_deterministic(env):
     assert set(a.instruction) <= test
     with pytest.raises(ValueError):
         tasks.sample_episodes(env, jax.random.key(0), 0)
+
+
+def _constant_policy(action):
+    def init(params, context, state):
+        return ()
+
+    def apply(params, context, carry, state, key):
+        return jnp.asarray(action), carry
+
+    return tasks.runner.Policy(init, apply)
+
+
+def test_action_noise_perturbs_the_executed_arm_commands_not_the_labels(env):
+    """DART noise injection (`context["action_noise"]`): the recorded actions are the policy's,
+    the executed arm commands are not (the arm moves under a zero command), σ = 0 changes
+    nothing, and the gripper command is left alone (the fingers do what the zero run's do)."""
+    still = _constant_policy([0.0, 0.0, 0.0, 0.0, -1.0])
+    n, steps = 8, 12
+    ep = tasks.runner.sample_episodes(env, jax.random.key(4), n)
+    base = {"variation": jnp.asarray(ep.variation)}
+
+    def run(ctx):
+        return tasks.runner.rollout(still, env, jax.random.key(4), n, steps, episodes=ep,
+                                    context=ctx, record=True)
+
+    clean = run(base)
+    zero = run({**base, "action_noise": jnp.zeros(n)})
+    noisy = run({**base, "action_noise": jnp.full(n, 0.5)})
+    for k in clean.trajectory["obs"]:
+        np.testing.assert_array_equal(zero.trajectory["obs"][k], clean.trajectory["obs"][k])
+    labels = noisy.trajectory["action"][:, :steps]
+    np.testing.assert_array_equal(labels, np.broadcast_to([0.0, 0.0, 0.0, 0.0, -1.0],
+                                                          labels.shape))
+    tcp_clean = clean.trajectory["obs"]["proprio"][:, -1, :3]
+    tcp_noisy = noisy.trajectory["obs"]["proprio"][:, -1, :3]
+    moved = np.linalg.norm(tcp_noisy - tcp_clean, axis=-1)
+    assert np.all(moved > 1e-3), moved  # every episode's arm went somewhere else
+    finger = slice(5, None)  # after TCP (3) and yaw (sin, cos): the finger state
+    np.testing.assert_allclose(noisy.trajectory["obs"]["proprio"][:, -1, finger],
+                               clean.trajectory["obs"]["proprio"][:, -1, finger], atol=2e-3)
