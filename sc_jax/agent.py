@@ -86,7 +86,7 @@ def make_agent(config: policy_lib.PolicyConfig, replan_every: int = 1) -> runner
         step = jnp.where(replan, 0, carry["step"])
         return chunk[step], {"chunk": chunk, "step": step + 1}
 
-    return runner.Policy(init, apply)
+    return runner.Policy(init, apply, f"agent/{config!r}/{replan_every}")
 
 
 def instruction_context(encoder: text_lib.TextEncoder, embodiment: str):

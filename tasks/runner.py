@@ -30,6 +30,9 @@ from tasks.core import SkillEnv
 class Policy(NamedTuple):
     init: Callable[..., Any]
     apply: Callable[..., tuple[jax.Array, Any]]
+    # A name for what the two functions compute (their code is hashed separately), for the
+    # store of exported rollout programs (`_exported`); None keeps the policy out of it.
+    cache_id: str | None = None
 
 
 class Episodes(NamedTuple):
@@ -78,7 +81,7 @@ def expert_policy(env: SkillEnv) -> Policy:
     def apply(params, context, carry, state, key):
         return env.expert(state, carry, context["variation"])
 
-    return Policy(init, apply)
+    return Policy(init, apply, f"expert/{env.skill_id}")
 
 
 def _no_carry(params, context, state):
@@ -93,8 +96,8 @@ def _random_apply(params, context, carry, state, key):
     return jax.random.uniform(key, (5,), minval=-1.0, maxval=1.0), carry
 
 
-ZERO_POLICY = Policy(_no_carry, _zero_apply)  # holds still, gripper open
-RANDOM_POLICY = Policy(_no_carry, _random_apply)  # uniform actions in [-1, 1]
+ZERO_POLICY = Policy(_no_carry, _zero_apply, "zero")  # holds still, gripper open
+RANDOM_POLICY = Policy(_no_carry, _random_apply, "random")  # uniform actions in [-1, 1]
 
 EXPERT, ZERO, RANDOM = 0, 1, 2
 
@@ -116,7 +119,7 @@ def scripted_policy(env: SkillEnv) -> Policy:
         action = jnp.stack([a_exp, a_zero, a_rand])[context["mode"]]
         return action, carry_exp
 
-    return Policy(init, apply)
+    return Policy(init, apply, f"scripted/{env.skill_id}")
 
 
 def _mesh(n: int) -> jax.sharding.Mesh | None:
@@ -228,6 +231,105 @@ def _first_call_lock(skill_id: str, fn, args):
         os.close(fd)  # releases the lock
 
 
+# ----- exported programs: a cached rollout without tracing ---------------------------------
+# A persistent-cache hit still traces and lowers the rollout to form its key: 10–18 s for an MJX
+# skill (`sc_jax.runtime.compile_clock`; the S13 expert rollout: 15.7 s in a fresh process with
+# the program in the cache, 2.7 s from its exported form). So the first process to run a
+# program also stores it exported (`jax.export`, StableHLO) under a key of everything the trace
+# depends on, and later processes load that and go straight to the (cached) XLA compile.
+_programs: dict[str, Callable] = {}
+
+
+def exports_dir(cache: str | Path) -> Path:
+    """Where exported rollout programs are kept: beside the compilation cache directory."""
+    cache = Path(cache)
+    return cache.with_name(cache.name + ".exports")
+
+
+@functools.cache
+def _code_digest() -> str:
+    """sha256 of what a traced rollout depends on besides its arguments: the source of `tasks`
+    and `sc_jax`, the versions of jax, jaxlib, mujoco and MJX, XLA flags and JAX's numerics."""
+    import hashlib
+    import importlib.metadata as md
+
+    h = hashlib.sha256()
+    root = Path(__file__).resolve().parents[1]
+    for pkg in ("tasks", "sc_jax"):
+        for f in sorted((root / pkg).rglob("*")):
+            if f.is_file() and "__pycache__" not in f.parts:
+                h.update(str(f.relative_to(root)).encode())
+                h.update(f.read_bytes())
+    for dist in ("jax", "jaxlib", "mujoco", "mujoco-mjx"):
+        try:
+            h.update(f"{dist}={md.version(dist)}".encode())
+        except md.PackageNotFoundError:
+            h.update(f"{dist}=?".encode())
+    h.update(os.environ.get("XLA_FLAGS", "").encode())
+    h.update(f"x64={jax.config.jax_enable_x64} "
+             f"precision={jax.config.jax_default_matmul_precision}".encode())
+    return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=64)
+def _scene_digest(skill: SkillEnv) -> str:
+    import hashlib
+
+    return hashlib.sha256(skill.build_xml().encode()).hexdigest()
+
+
+def _exported(fn, skill: SkillEnv, policy: Policy, max_steps: int, record: bool, call: tuple):
+    """`fn` as a program loaded from its exported form, stored on first use; None where that
+    is off: no compilation cache directory, a policy without `cache_id`, or no `flatbuffers`
+    (which `jax.export` serialisation needs). A stored form that does not load is made again.
+    """
+    cache = jax.config.jax_compilation_cache_dir
+    if not cache or policy.cache_id is None:
+        return None
+    try:
+        from jax import export
+        from jax._src.export import serialization  # noqa: F401 - needs flatbuffers
+    except ImportError:
+        return None
+    import hashlib
+    import re
+
+    leaves, tree = jax.tree.flatten(call)
+    spec = [(x.shape, str(x.dtype), str(getattr(x, "sharding", None))) for x in leaves]
+    # The tree's text holds the model's static fields, its NumPy arrays as wrapper objects
+    # named by address: those differ between processes, and the arrays are the model's, which
+    # the scene's MJCF (hashed) determines.
+    structure = re.sub(r" at 0x[0-9a-f]+", "", str(tree))
+    key = hashlib.sha256(repr((_code_digest(), skill.skill_id, _scene_digest(skill),
+                               policy.cache_id, max_steps, record, structure, spec)).encode()
+                         ).hexdigest()[:32]
+    prog = _programs.get(key)
+    if prog is not None:
+        return prog
+    path = exports_dir(cache) / f"{skill.skill_id}-{key}.jaxexport"
+    exp = None
+    if path.exists():
+        try:
+            exp = export.deserialize(bytearray(path.read_bytes()))
+        except Exception:  # noqa: BLE001 - a torn or stale file: export again below
+            exp = None
+    if exp is None:
+        flat = jax.jit(lambda *xs: fn(*jax.tree.unflatten(tree, xs)))
+        blob = export.export(flat)(*[jax.ShapeDtypeStruct(x.shape, x.dtype,
+                                                          sharding=getattr(x, "sharding", None))
+                                     for x in leaves]).serialize()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(blob)
+        os.replace(tmp, path)
+        # Run what a later process will load, so that both compile the same module (and the
+        # second finds it in the compilation cache).
+        exp = export.deserialize(bytearray(blob))
+    prog = jax.jit(exp.call)
+    _programs[key] = prog
+    return prog
+
+
 def rollout(
     policy: Policy,
     skill: SkillEnv,
@@ -277,8 +379,10 @@ def rollout(
         model = _replicated(skill, mesh)
         params = jax.device_put(params, rep)
     fn = _compiled(skill, policy, max_steps, record)
-    with _first_call_lock(skill.skill_id, fn, (params, context, keys, *args)):
-        out = fn(model, params, context, keys, *args)
+    call = (model, params, context, keys, *args)
+    with _first_call_lock(skill.skill_id, fn, call[1:]):
+        exported = _exported(fn, skill, policy, max_steps, record, call)
+        out = fn(*call) if exported is None else exported(*jax.tree.leaves(call))
     out = jax.device_get(out)
     return RolloutResult(
         success=np.asarray(out["success"]),

@@ -75,11 +75,11 @@ def test_compile_clock_counts_each_new_program_once():
     x = np.arange(7.0, dtype=np.float32)  # a host array: making it compiles nothing
     before = runtime.compile_clock()
     f(x).block_until_ready()
-    first = runtime.compile_delta(before)
-    assert first["programs"] == 1 and first["trace_s"] >= 0 and first["backend_s"] > 0
-    again = runtime.compile_clock()
+    again = runtime.compile_clock()  # raw seconds (compile_delta rounds them to 0.1)
+    assert again["programs"] - before["programs"] == 1
+    assert again["trace_s"] > before["trace_s"] and again["backend_s"] > before["backend_s"]
     f(x).block_until_ready()  # the same shapes: no trace, no compile
-    assert runtime.compile_delta(again) == {k: 0 for k in first}
+    assert runtime.compile_clock() == again
     f(np.arange(5.0, dtype=np.float32)).block_until_ready()  # a new shape: one more program
     assert runtime.compile_delta(again)["programs"] == 1
 
