@@ -287,8 +287,8 @@ def _exported(fn, skill: SkillEnv, policy: Policy, max_steps: int, record: bool,
     if not cache or policy.cache_id is None:
         return None
     try:
+        import flatbuffers  # noqa: F401 - what `jax.export` serialisation needs
         from jax import export
-        from jax._src.export import serialization  # noqa: F401 - needs flatbuffers
     except ImportError:
         return None
     import hashlib
