@@ -1,6 +1,6 @@
 """Learn the skill stream S1…S16 in order, then evaluate all 18 skills task-id-free.
 
-    python train.py demo                      # the README's default (54 min on 2 cores, cold cache)
+    python train.py demo                      # the README's default (45 min on 2 cores, cold cache)
     python train.py paper                     # sized as the paper (800 / 100 demos per skill)
     python train.py demo --resume             # continue a killed run at its next stage
     python train.py demo --methods skillscrafter --skillscrafter.no-ggm True --run runs/no_ggm
@@ -20,9 +20,10 @@ the second method (Seq-FT) learns its stream and evaluates its final knowledge b
 process beside the first's (SkillsCrafter's). Measured by `make demo` from a clean clone
 (15157b0 vs 2f94bb2, one run each): generation 9.8 → 7.3 min for the skills and 195 → 163 s for
 the primitives, the streams and final evaluations 44.6 → 41.9 min; the whole job 59.5 → 53.6
-min. Pass 1 for either to do that work in turn in one process (half the memory). The numbers
-are the same either way (every draw has its own key; `tests/test_stream.py` checks it bit for
-bit).
+min (and 45.3 min at d73f472, where the second process loads the first's rollouts exported
+instead of tracing them: `tasks.runner._exported`). Pass 1 for either to do that work in turn
+in one process (half the memory). The numbers are the same either way (every draw has its own
+key; `tests/test_stream.py` checks it bit for bit).
 """
 
 from __future__ import annotations
@@ -110,7 +111,7 @@ def presets() -> dict:
                                      out="runs/base_tiny",
                                      policy=POLICY_PRESETS["tiny"]))
     return {
-        "demo": ("The README default: the whole job, 54 min on 2 cores from a cold cache.", demo),
+        "demo": ("The README default: the whole job, 45 min on 2 cores from a cold cache.", demo),
         "paper": ("Sized as the paper: 800 demos per simulated skill, 100 per UR5 skill.", paper),
         "tiny": ("A two-skill smoke run (tests, CI).", tiny),
     }
