@@ -124,8 +124,9 @@ def time_account(r: dict) -> dict | None:
     """Where one method's time went, from its stage records and final evaluation entries:
     seconds of training, of the stage evaluations (SR_gt, open world, success matrix) and of
     the final evaluation, each with the part JAX spent compiling (tracing, lowering, XLA
-    compile or persistent-cache load; `sc_jax.runtime.compile_clock`), and how many programs
-    were compiled and how many loaded from the cache. None for runs made before the clock."""
+    compile or persistent-cache load; `sc_jax.runtime.compile_clock`), and how many XLA
+    programs JAX built (small ones included) and how many of them came from the persistent
+    cache. None for runs made before the clock."""
     stages = r.get("stages", [])
     final = list(r.get("final", {}).values())
     if not stages or not all("compile" in s for s in stages):
@@ -148,7 +149,7 @@ def time_account(r: dict) -> dict | None:
             hits += f["compile"]["cache_hits"]
     out = {k: {"seconds": round(v[0], 1), "compile_seconds": round(v[1], 1)}
            for k, v in acc.items()}
-    out["programs"] = {"compiled": programs - hits, "cache_loaded": hits}
+    out["programs"] = {"built": programs, "cache_loaded": hits}
     return out
 
 
@@ -195,7 +196,7 @@ def markdown(results: dict[str, dict]) -> str:
         lines += ["", "### Where the time went (minutes; compiling = tracing, lowering, XLA "
                   "compile or cache load)", "",
                   "| Method | training | of it compiling | stage evaluations | of it compiling "
-                  "| final evaluation | of it compiling | programs compiled / cache-loaded |",
+                  "| final evaluation | of it compiling | XLA programs (from the cache) |",
                   "|---|---|---|---|---|---|---|---|"]
         for name, a in accounts.items():
             if a is None:
@@ -203,7 +204,7 @@ def markdown(results: dict[str, dict]) -> str:
             cells = [f"{a[k]['seconds'] / 60:.1f} | {a[k]['compile_seconds'] / 60:.1f}"
                      for k in ("train", "stage_eval", "final_eval")]
             lines.append(f"| {name} | " + " | ".join(cells)
-                         + f" | {a['programs']['compiled']} / {a['programs']['cache_loaded']} |")
+                         + f" | {a['programs']['built']} ({a['programs']['cache_loaded']}) |")
     return "\n".join(lines) + "\n"
 
 

@@ -42,14 +42,14 @@ def test_time_account_adds_stage_and_final_times():
     a = evaluation.time_account({"stages": stages, "final": final})
     # By hand: training 30 + 20 s, of it compiling 1 + 0.5 + 4; stage evaluations (75 − 30) +
     # (33 − 20) s, of it 6 + 3 + 25 + 5 + 2 + 3; final 13 + 40 s, of it 5 + 2 + 21; programs
-    # 2 + 1 + 1 + 1 = 5 of which 1 from the cache.
+    # 2 + 1 + 1 + 1 = 5 built, 1 of them from the cache.
     assert a["train"] == {"seconds": 50.0, "compile_seconds": 5.5}
     assert a["stage_eval"] == {"seconds": 58.0, "compile_seconds": 44.0}
     assert a["final_eval"] == {"seconds": 53.0, "compile_seconds": 28.0}
-    assert a["programs"] == {"compiled": 4, "cache_loaded": 1}
+    assert a["programs"] == {"built": 5, "cache_loaded": 1}
     ps = {"S1": {"asr": 0.5, "ci95": (0.43, 0.57), "sr_gt": 0.6, "fr": 1 / 6}}
     md = evaluation.markdown({"m": {**_result(ps, 1.0), "stages": stages, "final": final}})
-    assert "| m | 0.8 | 0.1 | 1.0 | 0.7 | 0.9 | 0.5 | 4 / 1 |" in md
+    assert "| m | 0.8 | 0.1 | 1.0 | 0.7 | 0.9 | 0.5 | 5 (1) |" in md
     # A run made before the compile clock has no such table.
     old = [{k: v for k, v in s.items() if k != "compile"} for s in stages]
     assert evaluation.time_account({"stages": old, "final": final}) is None
