@@ -41,47 +41,52 @@ def main() -> None:
     from sc_jax import runtime
 
     runtime.configure()
+    import dataclasses
+
     import jax
     import numpy as np
 
     import tasks
-    from sc_jax import agent
+    import train
     from sc_jax.oracle import Oracle, OracleConfig
     from tasks import dataset, generate, runner
 
+    demo = train.presets()["demo"][1]  # its data size and optimisation
     rows = []
     gen = {}
     for sig in args.sigmas:
         root = f"{args.data}dart{sig}"
+        data = dataclasses.replace(demo.data, root=root, action_noise=sig)
         for skill in args.skills:
-            want = 100 if tasks.info(skill).embodiment == "franka" else 50
+            franka = tasks.info(skill).embodiment == "franka"
+            want = data.sim_episodes if franka else data.real_episodes
             try:
                 d = dataset.load(root, skill)
-                ok = d.num_episodes >= want and d.meta.get("action_noise", 0.0) == sig
+                ok = train.demos_unfit(d.meta, d.num_episodes, want, data) is None
                 gen[(skill, sig)] = d.meta.get("expert_success_rate")
             except dataset.DatasetError:
                 ok = False
             if not ok:
-                stats = generate.generate_skill(skill, want, root, 0, 256, progress=False,
-                                                action_noise=sig)
+                stats = generate.generate_skill(skill, want, root, data.seed, data.batch,
+                                                progress=False, action_noise=sig)
                 gen[(skill, sig)] = stats["expert_success_rate"]
     for skill in args.skills:
         env = tasks.make(skill)
         for sig in args.sigmas:
             for seed in args.seeds:
                 cfg = OracleConfig(base=args.base, demos=f"{args.data}dart{sig}",
-                                   out=f"{args.out}{sig}", train_episodes=100,
-                                   real_train_episodes=50, epochs=10, lr=1e-3, batch_size=32,
-                                   seeds=(seed,), progress=False)
+                                   out=f"{args.out}{sig}",
+                                   train_episodes=demo.data.sim_episodes,
+                                   real_train_episodes=demo.data.real_episodes,
+                                   epochs=demo.train.epochs, lr=demo.train.lr,
+                                   batch_size=demo.train.batch_size, seeds=(seed,),
+                                   progress=False)
                 o = Oracle(cfg)
                 t0 = time.time()
                 adapters, record = o.adapter(skill, seed)
                 key = jax.random.fold_in(jax.random.key(seed + 1), int(skill[1:]))
                 eps = runner.sample_episodes(env, key, args.episodes, "test")
-                ctx = agent.instruction_context(o.encoder, env.embodiment.name)(eps)
-                res = runner.rollout(agent.make_agent(o.policy, 1), env, key, args.episodes,
-                                     episodes=eps, context=ctx,
-                                     params=agent.agent_params(o.params, adapters))
+                res = o.rollout(env, key, eps, adapters)
                 row = {"skill": skill, "sigma": sig, "seed": seed,
                        "oracle": float(np.mean(res.success)),
                        "expert_under_noise": gen[(skill, sig)],

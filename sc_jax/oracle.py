@@ -174,13 +174,23 @@ class Oracle:
         return {"base": self.base_id, "episodes": c.episodes, "replan_every": c.replan_every,
                 "split": c.split, "seed": seed}
 
+    def rollout(self, env, key, episodes, adapters):
+        """The base with `adapters` acting in `episodes` of `env` (closed loop, instruction from
+        each episode's phrasing): `tasks.runner.RolloutResult`."""
+        from sc_jax import agent
+        from tasks import runner
+
+        context = agent.instruction_context(self.encoder, env.embodiment.name)(episodes)
+        return runner.rollout(agent.make_agent(self.policy, self.cfg.replan_every), env, key,
+                              len(episodes.variation), episodes=episodes,
+                              params=agent.agent_params(self.params, adapters), context=context)
+
     def evaluate(self, skill: str, seed: int) -> dict:
         """Expert, base and oracle success on the same episodes (cached in eval.json)."""
         import jax
         import jax.numpy as jnp
 
         import tasks
-        from sc_jax import agent
         from tasks import runner
 
         c = self.cfg
@@ -200,14 +210,11 @@ class Oracle:
         expert = runner.rollout(runner.scripted_policy(env), env, key, c.episodes,
                                 episodes=episodes, context=ctx)
         t_expert = time.time() - t0
-        policy = agent.make_agent(self.policy, c.replan_every)
-        context = agent.instruction_context(self.encoder, env.embodiment.name)(episodes)
         zero = jax.tree.map(jnp.zeros_like, adapters)  # exactly the base, same program
         results = {}
         for name, ad in (("base", zero), ("oracle", adapters)):
             t0 = time.time()
-            res = runner.rollout(policy, env, key, c.episodes, episodes=episodes,
-                                 params=agent.agent_params(self.params, ad), context=context)
+            res = self.rollout(env, key, episodes, ad)
             results[name] = _rates(res, time.time() - t0)
         out = {"skill": skill, "name": env.name, "embodiment": env.embodiment.name,
                "role": env.role, "config": config, "expert": _rates(expert, t_expert),
