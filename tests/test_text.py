@@ -117,6 +117,22 @@ def test_disk_cache_round_trip(tmp_path, monkeypatch):
     np.testing.assert_array_equal(reloaded.encode(texts), emb)
 
 
+def test_disk_cache_merges_writers(tmp_path):
+    # Two encoders open the same (empty) cache, as train.py's worker processes do; each then
+    # encodes a text the other has not. The second write must keep the first's entry (a
+    # whole-file rewrite from memory dropped it), and picks it up in memory too.
+    path = tmp_path / "emb.npz"
+    first, second = T.TextEncoder(cache_path=path), T.TextEncoder(cache_path=path)
+    a = first.encode(["open the top drawer"])
+    b = second.encode(["push the maroon button"])
+    assert second.cache_info().size == 2
+    reloaded = T.TextEncoder(cache_path=path)
+    assert reloaded.cache_info().size == 2
+    np.testing.assert_array_equal(reloaded.encode(["open the top drawer"]), a)
+    np.testing.assert_array_equal(reloaded.encode(["push the maroon button"]), b)
+    assert reloaded.cache_info().misses == 0
+
+
 @pytest.mark.parametrize("damage", ["garbage", "truncated", "other_model"])
 def test_broken_disk_cache_warns_and_rebuilds(tmp_path, damage, encoder):
     path = tmp_path / "emb.npz"
