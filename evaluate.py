@@ -32,7 +32,12 @@ from pathlib import Path
 
 from sc_jax import runtime
 
-ROUTINGS = ("top", "paper", "official")  # SkSA rules `--routing` can impose at inference
+# What `--routing` and `--embed` can impose at inference: the TOP ablation or a SkSA weight
+# rule (`SkillsCrafterConfig.weights`), and the routing embeddings (`skillscrafter.EMBED_MODES`).
+# Spelled out here so that `--help` and `--compare` do not import JAX and MJX;
+# tests/test_evaluation_table.py checks that they match the library's.
+ROUTINGS = ("top", "paper", "official")
+EMBED_MODES = ("template", "bare", "bare+embodiment")
 
 
 FINAL = "final_eval.json"  # <run>/<method>/: the last final evaluation and what it was of
@@ -105,8 +110,6 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
         cfg = dataclasses.replace(cfg, skillscrafter=sk)
         methods = ["skillscrafter"]
     if embed is not None:
-        from sc_jax.methods.skillscrafter import EMBED_MODES
-
         if embed not in EMBED_MODES:
             raise ValueError(f"embed must be one of {EMBED_MODES}, not {embed!r}")
         cfg = dataclasses.replace(cfg, skillscrafter=dataclasses.replace(cfg.skillscrafter,
@@ -188,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--routing", choices=ROUTINGS,
                    help="re-evaluate SkillsCrafter with this SkSA rule at inference only "
                         "(report in RUN/eval_ROUTING/)")
-    p.add_argument("--embed", choices=("template", "bare", "bare+embodiment"),
+    p.add_argument("--embed", choices=EMBED_MODES,
                    help="re-evaluate SkillsCrafter with these routing embeddings at inference "
                         "only (report in RUN/eval_embed_EMBED/)")
     p.add_argument("--quiet", action="store_true")

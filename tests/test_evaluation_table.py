@@ -55,3 +55,17 @@ def test_time_account_adds_stage_and_final_times():
     assert evaluation.time_account({"stages": old, "final": final}) is None
     assert "Where the time went" not in evaluation.markdown(
         {"m": {**_result(ps, 1.0), "stages": old, "final": final}})
+
+
+def test_evaluate_cli_choices_match_the_library():
+    # evaluate.py spells its --routing / --embed choices out (its CLI does not import JAX);
+    # they must be exactly what SkillsCrafterConfig accepts.
+    import evaluate
+    from sc_jax.methods import skillscrafter
+
+    assert evaluate.EMBED_MODES == skillscrafter.EMBED_MODES
+    assert set(evaluate.ROUTINGS) == {"top", *skillscrafter.WEIGHTS}
+    for w in skillscrafter.WEIGHTS:
+        assert skillscrafter.SkillsCrafterConfig(weights=w).weights == w
+    for e in skillscrafter.EMBED_MODES:
+        assert skillscrafter.SkillsCrafterConfig(embed=e).embed == e

@@ -45,6 +45,7 @@ from tasks import runner
 from tasks.core import SkillEnv
 
 EMBED_MODES = ("template", "bare", "bare+embodiment")
+WEIGHTS = ("paper", "official")  # SkSA weight rules (`SkillsCrafterConfig.weights`)
 
 
 @dataclass(frozen=True)
@@ -114,8 +115,8 @@ class SkillsCrafterConfig:
     def __post_init__(self):
         if self.embed not in EMBED_MODES:
             raise ValueError(f"embed must be one of {EMBED_MODES}, not {self.embed!r}")
-        if self.weights not in ("paper", "official"):
-            raise ValueError(f"weights must be 'paper' or 'official', not {self.weights!r}")
+        if self.weights not in WEIGHTS:
+            raise ValueError(f"weights must be one of {WEIGHTS}, not {self.weights!r}")
         if self.sot_mode not in ("abs", "square", "signed"):
             raise ValueError(f"sot_mode must be abs|square|signed, not {self.sot_mode!r}")
         if self.subspace_mode not in ("rank", "energy"):
