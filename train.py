@@ -146,6 +146,11 @@ def load_run(run: str | Path) -> tuple[RunConfig, dict]:
     return config_from_dict(progress["config"]), progress
 
 
+# Fields added to the configuration after runs were made, with their defaults: at the default
+# a field stays out of the stream hash, so those runs hash (and `--resume`) as they did.
+LATER_FIELDS = {("data", "action_noise"): 0.0}
+
+
 def stream_hash(cfg: RunConfig) -> str:
     """Hash of everything that decides the stream's numbers (not paths, resume, progress)."""
     d = config_dict(cfg)
@@ -154,8 +159,9 @@ def stream_hash(cfg: RunConfig) -> str:
         d.pop(k, None)
     d["pretrain"].pop("overwrite", None)
     d["pretrain"].pop("progress", None)
-    if not d["data"].get("action_noise"):  # added later: runs made before it hash as they did
-        d["data"].pop("action_noise", None)
+    for (section, name), default in LATER_FIELDS.items():
+        if d[section].get(name, default) == default:
+            d[section].pop(name, None)
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
