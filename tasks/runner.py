@@ -237,7 +237,36 @@ def _first_call_lock(skill_id: str, fn, args):
 # the program in the cache, 2.7 s from its exported form). So the first process to run a
 # program also stores it exported (`jax.export`, StableHLO) under a key of everything the trace
 # depends on, and later processes load that and go straight to the (cached) XLA compile.
+# A new code version makes every stored program unreachable (the key hashes the source), so the
+# store is bounded: loading a program marks it used (mtime), and storing one removes the least
+# recently used beyond `EXPORTS_MAX_BYTES` (`SC_JAX_EXPORTS_MAX_MB`; the `make demo` programs
+# take 21 MB).
 _programs: dict[str, Callable] = {}
+EXPORTS_MAX_BYTES = int(float(os.environ.get("SC_JAX_EXPORTS_MAX_MB", "512")) * 2**20)
+
+
+def prune_exports(directory: str | Path, max_bytes: int = EXPORTS_MAX_BYTES,
+                  keep: Path | None = None) -> list[Path]:
+    """Delete the least recently used `*.jaxexport` files of `directory` until the rest fit in
+    `max_bytes` (`keep`, the file just stored, stays); returns what was deleted."""
+    entries = []
+    for f in Path(directory).glob("*.jaxexport"):
+        try:
+            st = f.stat()
+        except FileNotFoundError:  # another process pruned it
+            continue
+        entries.append((st.st_mtime, f.name, f, st.st_size))
+    total = sum(e[3] for e in entries)
+    removed = []
+    for _, _, f, size in sorted(entries):
+        if total <= max_bytes:
+            break
+        if keep is not None and f == keep:
+            continue
+        f.unlink(missing_ok=True)
+        total -= size
+        removed.append(f)
+    return removed
 
 
 def exports_dir(cache: str | Path) -> Path:
@@ -311,8 +340,13 @@ def _exported(fn, skill: SkillEnv, policy: Policy, max_steps: int, record: bool,
     if path.exists():
         try:
             exp = export.deserialize(bytearray(path.read_bytes()))
-        except Exception:  # noqa: BLE001 - a torn or stale file: export again below
+        except Exception:  # noqa: BLE001 - a torn or stale file (or pruned): export again
             exp = None
+        else:
+            try:
+                os.utime(path)  # used now: what `prune_exports` removes last
+            except OSError:
+                pass
     if exp is None:
         flat = jax.jit(lambda *xs: fn(*jax.tree.unflatten(tree, xs)))
         blob = export.export(flat)(*[jax.ShapeDtypeStruct(x.shape, x.dtype,
@@ -322,6 +356,7 @@ def _exported(fn, skill: SkillEnv, policy: Policy, max_steps: int, record: bool,
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         tmp.write_bytes(blob)
         os.replace(tmp, path)
+        prune_exports(path.parent, keep=path)
         # Run what a later process will load, so that both compile the same module (and the
         # second finds it in the compilation cache).
         exp = export.deserialize(bytearray(blob))

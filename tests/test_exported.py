@@ -55,3 +55,25 @@ def test_a_later_process_loads_the_exported_rollout_with_the_same_numbers(tmp_pa
         assert a.files == b.files
         for k in a.files:
             np.testing.assert_array_equal(a[k], b[k], err_msg=f"{name} {k}")
+
+
+def test_prune_exports_removes_the_least_recently_used(tmp_path):
+    import os
+
+    from tasks import runner
+
+    sizes = {"a": 400, "b": 300, "c": 200, "d": 100}  # a used longest ago, d most recently
+    for i, (name, size) in enumerate(sizes.items()):
+        f = tmp_path / f"S1-{name}.jaxexport"
+        f.write_bytes(b"x" * size)
+        os.utime(f, (1000 + i, 1000 + i))
+    (tmp_path / "notes.txt").write_bytes(b"y" * 5000)  # not a stored program: left alone
+    removed = runner.prune_exports(tmp_path, max_bytes=350)
+    assert [f.name for f in removed] == ["S1-a.jaxexport", "S1-b.jaxexport"]  # 1000 → 300
+    assert sorted(f.name for f in tmp_path.iterdir()) == [
+        "S1-c.jaxexport", "S1-d.jaxexport", "notes.txt"]
+    # The file just stored stays even if it is the oldest; an empty budget removes the rest.
+    keep = tmp_path / "S1-c.jaxexport"
+    assert [f.name for f in runner.prune_exports(tmp_path, 0, keep=keep)] == ["S1-d.jaxexport"]
+    assert runner.prune_exports(tmp_path, 10**6) == []
+    assert keep.exists()
