@@ -124,31 +124,36 @@ def time_account(r: dict) -> dict | None:
     """Where one method's time went, from its stage records and final evaluation entries:
     seconds of training, of the stage evaluations (SR_gt, open world, success matrix) and of
     the final evaluation, each with the part JAX spent compiling (tracing, lowering, XLA
-    compile or persistent-cache load; `sc_jax.runtime.compile_clock`), and how many XLA
+    compile or persistent-cache load; `sc_jax.runtime.compile_clock`) and the part spent
+    waiting for another process to compile a rollout both need, and how many XLA
     programs JAX built (small ones included) and how many of them came from the persistent
     cache. None for runs made before the clock."""
     stages = r.get("stages", [])
     final = list(r.get("final", {}).values())
     if not stages or not all("compile" in s for s in stages):
         return None
-    acc = {"train": [0.0, 0.0], "stage_eval": [0.0, 0.0], "final_eval": [0.0, 0.0]}
+    acc = {"train": [0.0, 0.0, 0.0], "stage_eval": [0.0, 0.0, 0.0],
+           "final_eval": [0.0, 0.0, 0.0]}
     programs = hits = 0
+
+    def add(phase: str, seconds: float, clock: dict) -> None:
+        acc[phase][0] += seconds
+        acc[phase][1] += _compile_s(clock)
+        acc[phase][2] += clock.get("lock_wait_s", 0.0)  # runs before the wait was clocked: 0
+
     for s in stages:
-        acc["train"][0] += s["train_seconds"]
-        acc["train"][1] += _compile_s(s["compile"]["train"])
-        acc["stage_eval"][0] += s["seconds"] - s["train_seconds"]
-        acc["stage_eval"][1] += _compile_s(s["compile"]["eval"])
+        add("train", s["train_seconds"], s["compile"]["train"])
+        add("stage_eval", s["seconds"] - s["train_seconds"], s["compile"]["eval"])
         for part in s["compile"].values():
             programs += part["programs"]
             hits += part["cache_hits"]
     for f in final:
         if "compile" in f:
-            acc["final_eval"][0] += f["seconds"]
-            acc["final_eval"][1] += _compile_s(f["compile"])
+            add("final_eval", f["seconds"], f["compile"])
             programs += f["compile"]["programs"]
             hits += f["compile"]["cache_hits"]
-    out = {k: {"seconds": round(v[0], 1), "compile_seconds": round(v[1], 1)}
-           for k, v in acc.items()}
+    out = {k: {"seconds": round(v[0], 1), "compile_seconds": round(v[1], 1),
+               "lock_wait_seconds": round(v[2], 1)} for k, v in acc.items()}
     out["programs"] = {"built": programs, "cache_loaded": hits}
     return out
 
@@ -196,12 +201,14 @@ def markdown(results: dict[str, dict]) -> str:
         lines += ["", "### Where the time went (minutes; compiling = tracing, lowering, XLA "
                   "compile or cache load)", "",
                   "| Method | training | of it compiling | stage evaluations | of it compiling "
-                  "| final evaluation | of it compiling | XLA programs (from the cache) |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  "| of it waiting | final evaluation | of it compiling | of it waiting "
+                  "| XLA programs (from the cache) |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for name, a in accounts.items():
             if a is None:
                 continue
             cells = [f"{a[k]['seconds'] / 60:.1f} | {a[k]['compile_seconds'] / 60:.1f}"
+                     + (f" | {a[k]['lock_wait_seconds'] / 60:.1f}" if k != "train" else "")
                      for k in ("train", "stage_eval", "final_eval")]
             lines.append(f"| {name} | " + " | ".join(cells)
                          + f" | {a['programs']['built']} ({a['programs']['cache_loaded']}) |")

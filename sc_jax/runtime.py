@@ -142,8 +142,10 @@ _COMPILE_EVENTS = {
     "/jax/core/compile/backend_compile_duration": "backend_s",
     "/jax/compilation_cache/cache_retrieval_time_sec": "cache_load_s",
 }
+# `lock_wait_s`: seconds spent waiting for another process to finish compiling a rollout both
+# need (`tasks.runner`'s first-call lock, `add_lock_wait`); not compile time of this process.
 _compile_totals = {"trace_s": 0.0, "lower_s": 0.0, "backend_s": 0.0, "cache_load_s": 0.0,
-                   "programs": 0, "cache_hits": 0}
+                   "programs": 0, "cache_hits": 0, "lock_wait_s": 0.0}
 _clock_on = False
 
 
@@ -160,12 +162,19 @@ def _on_event(event: str, **_) -> None:
         _compile_totals["cache_hits"] += 1
 
 
+def add_lock_wait(seconds: float) -> None:
+    """Count `seconds` spent blocked on another process's compile (`compile_clock`'s
+    `lock_wait_s`)."""
+    _compile_totals["lock_wait_s"] += seconds
+
+
 def compile_clock() -> dict:
     """This process's compile accounting so far: seconds spent tracing (`trace_s`), lowering
     (`lower_s`) and in the backend (`backend_s`: XLA compiles plus persistent-cache loads, of
     which `cache_load_s` reading the cache), the number of backend programs (`programs`) and of
-    those loaded from the persistent cache (`cache_hits`). The first call starts the clock;
-    `compile_delta(before)` is the account of what ran since `before`."""
+    those loaded from the persistent cache (`cache_hits`), and the seconds spent waiting for
+    another process to compile a program this one then loads (`lock_wait_s`). The first call
+    starts the clock; `compile_delta(before)` is the account of what ran since `before`."""
     global _clock_on
     if not _clock_on:
         import jax.monitoring
@@ -180,5 +189,5 @@ def compile_delta(before: dict, after: dict | None = None) -> dict:
     """The compile account between two `compile_clock()` readings (`after` defaults to now;
     seconds rounded to 0.1)."""
     now = compile_clock() if after is None else after
-    return {k: (round(now[k] - before[k], 1) if k.endswith("_s") else now[k] - before[k])
-            for k in now}
+    return {k: (round(now[k] - before.get(k, 0.0), 1) if k.endswith("_s")
+                else now[k] - before.get(k, 0)) for k in now}

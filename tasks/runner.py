@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -224,7 +225,14 @@ def _first_call_lock(skill_id: str, fn, args):
     locks.mkdir(parents=True, exist_ok=True)
     fd = os.open(locks / f"rollout-{skill_id}.lock", os.O_RDWR | os.O_CREAT, 0o644)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+        try:  # free: no wait to count
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:  # another process is compiling it: wait, and count the wait
+            t0 = time.perf_counter()
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            from sc_jax import runtime
+
+            runtime.add_lock_wait(time.perf_counter() - t0)
         yield
         _called.add(sig)
     finally:

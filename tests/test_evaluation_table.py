@@ -25,9 +25,12 @@ def test_markdown_rows_and_missing_values():
     assert "mean ASR S1–S16 n/a, mean FR S1–S16 n/a" in md and "n/a%" not in md
 
 
-def _clock(trace, lower, backend, programs, hits):
-    return {"trace_s": trace, "lower_s": lower, "backend_s": backend, "cache_load_s": 0.0,
-            "programs": programs, "cache_hits": hits}
+def _clock(trace, lower, backend, programs, hits, wait=None):
+    c = {"trace_s": trace, "lower_s": lower, "backend_s": backend, "cache_load_s": 0.0,
+         "programs": programs, "cache_hits": hits}
+    if wait is not None:  # runs made before the lock wait was clocked have no lock_wait_s
+        c["lock_wait_s"] = wait
+    return c
 
 
 def test_time_account_adds_stage_and_final_times():
@@ -35,21 +38,25 @@ def test_time_account_adds_stage_and_final_times():
         {"train_seconds": 30.0, "seconds": 75.0,
          "compile": {"train": _clock(1.0, 0.5, 4.0, 2, 0), "eval": _clock(6.0, 3.0, 25.0, 1, 0)}},
         {"train_seconds": 20.0, "seconds": 33.0,
-         "compile": {"train": _clock(0.0, 0.0, 0.0, 0, 0), "eval": _clock(5.0, 2.0, 3.0, 1, 1)}},
+         "compile": {"train": _clock(0.0, 0.0, 0.0, 0, 0),
+                     "eval": _clock(5.0, 2.0, 3.0, 1, 1, wait=4.0)}},
     ]
-    final = {"S1": {"seconds": 13.0, "compile": _clock(0.0, 0.0, 0.0, 0, 0)},
-             "S2": {"seconds": 40.0, "compile": _clock(5.0, 2.0, 21.0, 1, 0)}}
+    final = {"S1": {"seconds": 13.0, "compile": _clock(0.0, 0.0, 0.0, 0, 0, wait=0.0)},
+             "S2": {"seconds": 40.0, "compile": _clock(5.0, 2.0, 21.0, 1, 0, wait=6.0)}}
     a = evaluation.time_account({"stages": stages, "final": final})
     # By hand: training 30 + 20 s, of it compiling 1 + 0.5 + 4; stage evaluations (75 − 30) +
     # (33 − 20) s, of it 6 + 3 + 25 + 5 + 2 + 3; final 13 + 40 s, of it 5 + 2 + 21; programs
-    # 2 + 1 + 1 + 1 = 5 built, 1 of them from the cache.
-    assert a["train"] == {"seconds": 50.0, "compile_seconds": 5.5}
-    assert a["stage_eval"] == {"seconds": 58.0, "compile_seconds": 44.0}
-    assert a["final_eval"] == {"seconds": 53.0, "compile_seconds": 28.0}
+    # 2 + 1 + 1 + 1 = 5 built, 1 of them from the cache; waits 4 s (stage 2), 6 s (final S2),
+    # none counted where a clock has no lock_wait_s.
+    assert a["train"] == {"seconds": 50.0, "compile_seconds": 5.5, "lock_wait_seconds": 0.0}
+    assert a["stage_eval"] == {"seconds": 58.0, "compile_seconds": 44.0,
+                               "lock_wait_seconds": 4.0}
+    assert a["final_eval"] == {"seconds": 53.0, "compile_seconds": 28.0,
+                               "lock_wait_seconds": 6.0}
     assert a["programs"] == {"built": 5, "cache_loaded": 1}
     ps = {"S1": {"asr": 0.5, "ci95": (0.43, 0.57), "sr_gt": 0.6, "fr": 1 / 6}}
     md = evaluation.markdown({"m": {**_result(ps, 1.0), "stages": stages, "final": final}})
-    assert "| m | 0.8 | 0.1 | 1.0 | 0.7 | 0.9 | 0.5 | 5 (1) |" in md
+    assert "| m | 0.8 | 0.1 | 1.0 | 0.7 | 0.1 | 0.9 | 0.5 | 0.1 | 5 (1) |" in md
     # A run made before the compile clock has no such table.
     old = [{k: v for k, v in s.items() if k != "compile"} for s in stages]
     assert evaluation.time_account({"stages": old, "final": final}) is None
