@@ -247,16 +247,31 @@ def _first_call_lock(skill_id: str, fn, args):
 # depends on, and later processes load that and go straight to the (cached) XLA compile.
 # A new code version makes every stored program unreachable (the key hashes the source), so the
 # store is bounded: loading a program marks it used (mtime), and storing one removes the least
-# recently used beyond `EXPORTS_MAX_BYTES` (`SC_JAX_EXPORTS_MAX_MB`; the `make demo` programs
-# take 21 MB).
+# recently used beyond `exports_budget()` (`SC_JAX_EXPORTS_MAX_MB`, default 512; the `make demo`
+# programs take 21 MB).
 _programs: dict[str, Callable] = {}
-EXPORTS_MAX_BYTES = int(float(os.environ.get("SC_JAX_EXPORTS_MAX_MB", "512")) * 2**20)
+EXPORTS_MAX_MB = 512.0  # default budget of the store
 
 
-def prune_exports(directory: str | Path, max_bytes: int = EXPORTS_MAX_BYTES,
+def exports_budget() -> int:
+    """The store's budget in bytes: `SC_JAX_EXPORTS_MAX_MB` megabytes, else 512."""
+    raw = os.environ.get("SC_JAX_EXPORTS_MAX_MB", "").strip()
+    try:
+        mb = float(raw) if raw else EXPORTS_MAX_MB
+    except ValueError:
+        raise ValueError(
+            f"SC_JAX_EXPORTS_MAX_MB must be a number of megabytes, not {raw!r}") from None
+    if not mb >= 0 or mb == float("inf"):
+        raise ValueError(f"SC_JAX_EXPORTS_MAX_MB must be finite and ≥ 0, not {raw!r}")
+    return int(mb * 2**20)
+
+
+def prune_exports(directory: str | Path, max_bytes: int | None = None,
                   keep: Path | None = None) -> list[Path]:
     """Delete the least recently used `*.jaxexport` files of `directory` until the rest fit in
-    `max_bytes` (`keep`, the file just stored, stays); returns what was deleted."""
+    `max_bytes` (default `exports_budget()`; `keep`, the file just stored, stays); returns
+    what was deleted."""
+    max_bytes = exports_budget() if max_bytes is None else max_bytes
     entries = []
     for f in Path(directory).glob("*.jaxexport"):
         try:

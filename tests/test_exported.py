@@ -77,3 +77,18 @@ def test_prune_exports_removes_the_least_recently_used(tmp_path):
     assert [f.name for f in runner.prune_exports(tmp_path, 0, keep=keep)] == ["S1-d.jaxexport"]
     assert runner.prune_exports(tmp_path, 10**6) == []
     assert keep.exists()
+
+
+def test_exports_budget_from_the_environment(monkeypatch):
+    import pytest
+
+    from tasks import runner
+
+    monkeypatch.delenv("SC_JAX_EXPORTS_MAX_MB", raising=False)
+    assert runner.exports_budget() == 512 * 2**20
+    monkeypatch.setenv("SC_JAX_EXPORTS_MAX_MB", "1.5")
+    assert runner.exports_budget() == 3 * 2**19
+    for bad in ("lots", "-1", "nan"):
+        monkeypatch.setenv("SC_JAX_EXPORTS_MAX_MB", bad)
+        with pytest.raises(ValueError, match="SC_JAX_EXPORTS_MAX_MB"):
+            runner.exports_budget()
