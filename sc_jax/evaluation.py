@@ -120,12 +120,17 @@ def _compile_s(c: dict) -> float:
     return c["trace_s"] + c["lower_s"] + c["backend_s"]
 
 
+def _minutes(seconds: float | None) -> str:
+    return "n/a" if seconds is None else f"{seconds / 60:.1f}"
+
+
 def time_account(r: dict) -> dict | None:
     """Where one method's time went, from its stage records and final evaluation entries:
     seconds of training, of the stage evaluations (SR_gt, open world, success matrix) and of
     the final evaluation, each with the part JAX spent compiling (tracing, lowering, XLA
     compile or persistent-cache load; `sc_jax.runtime.compile_clock`) and the part spent
-    waiting for another process to compile a rollout both need, and how many XLA
+    waiting for another process to compile a rollout both need (None for runs made before
+    that was clocked), and how many XLA
     programs JAX built (small ones included) and how many of them came from the persistent
     cache. None for runs made before the clock."""
     stages = r.get("stages", [])
@@ -139,7 +144,9 @@ def time_account(r: dict) -> dict | None:
     def add(phase: str, seconds: float, clock: dict) -> None:
         acc[phase][0] += seconds
         acc[phase][1] += _compile_s(clock)
-        acc[phase][2] += clock.get("lock_wait_s", 0.0)  # runs before the wait was clocked: 0
+        # Runs made before the wait was clocked have no `lock_wait_s`: unknown, not 0.
+        wait = clock.get("lock_wait_s")
+        acc[phase][2] = None if wait is None or acc[phase][2] is None else acc[phase][2] + wait
 
     for s in stages:
         add("train", s["train_seconds"], s["compile"]["train"])
@@ -153,7 +160,8 @@ def time_account(r: dict) -> dict | None:
             programs += f["compile"]["programs"]
             hits += f["compile"]["cache_hits"]
     out = {k: {"seconds": round(v[0], 1), "compile_seconds": round(v[1], 1),
-               "lock_wait_seconds": round(v[2], 1)} for k, v in acc.items()}
+               "lock_wait_seconds": None if v[2] is None else round(v[2], 1)}
+           for k, v in acc.items()}
     out["programs"] = {"built": programs, "cache_loaded": hits}
     return out
 
@@ -208,7 +216,7 @@ def markdown(results: dict[str, dict]) -> str:
             if a is None:
                 continue
             cells = [f"{a[k]['seconds'] / 60:.1f} | {a[k]['compile_seconds'] / 60:.1f}"
-                     + (f" | {a[k]['lock_wait_seconds'] / 60:.1f}" if k != "train" else "")
+                     + (f" | {_minutes(a[k]['lock_wait_seconds'])}" if k != "train" else "")
                      for k in ("train", "stage_eval", "final_eval")]
             lines.append(f"| {name} | " + " | ".join(cells)
                          + f" | {a['programs']['built']} ({a['programs']['cache_loaded']}) |")

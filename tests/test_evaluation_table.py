@@ -36,7 +36,8 @@ def _clock(trace, lower, backend, programs, hits, wait=None):
 def test_time_account_adds_stage_and_final_times():
     stages = [
         {"train_seconds": 30.0, "seconds": 75.0,
-         "compile": {"train": _clock(1.0, 0.5, 4.0, 2, 0), "eval": _clock(6.0, 3.0, 25.0, 1, 0)}},
+         "compile": {"train": _clock(1.0, 0.5, 4.0, 2, 0),
+                     "eval": _clock(6.0, 3.0, 25.0, 1, 0, wait=0.0)}},
         {"train_seconds": 20.0, "seconds": 33.0,
          "compile": {"train": _clock(0.0, 0.0, 0.0, 0, 0),
                      "eval": _clock(5.0, 2.0, 3.0, 1, 1, wait=4.0)}},
@@ -46,9 +47,9 @@ def test_time_account_adds_stage_and_final_times():
     a = evaluation.time_account({"stages": stages, "final": final})
     # By hand: training 30 + 20 s, of it compiling 1 + 0.5 + 4; stage evaluations (75 − 30) +
     # (33 − 20) s, of it 6 + 3 + 25 + 5 + 2 + 3; final 13 + 40 s, of it 5 + 2 + 21; programs
-    # 2 + 1 + 1 + 1 = 5 built, 1 of them from the cache; waits 4 s (stage 2), 6 s (final S2),
-    # none counted where a clock has no lock_wait_s.
-    assert a["train"] == {"seconds": 50.0, "compile_seconds": 5.5, "lock_wait_seconds": 0.0}
+    # 2 + 1 + 1 + 1 = 5 built, 1 of them from the cache; waits 4 s (stage 2), 6 s (final S2);
+    # unknown (None) where a clock has no lock_wait_s (the training clocks here).
+    assert a["train"] == {"seconds": 50.0, "compile_seconds": 5.5, "lock_wait_seconds": None}
     assert a["stage_eval"] == {"seconds": 58.0, "compile_seconds": 44.0,
                                "lock_wait_seconds": 4.0}
     assert a["final_eval"] == {"seconds": 53.0, "compile_seconds": 28.0,
@@ -57,6 +58,13 @@ def test_time_account_adds_stage_and_final_times():
     ps = {"S1": {"asr": 0.5, "ci95": (0.43, 0.57), "sr_gt": 0.6, "fr": 1 / 6}}
     md = evaluation.markdown({"m": {**_result(ps, 1.0), "stages": stages, "final": final}})
     assert "| m | 0.8 | 0.1 | 1.0 | 0.7 | 0.1 | 0.9 | 0.5 | 0.1 | 5 (1) |" in md
+    # A run made before the lock wait was clocked: "n/a", not 0.0.
+    unclocked = [{**st, "compile": {k: {n: v for n, v in c.items() if n != "lock_wait_s"}
+                                    for k, c in st["compile"].items()}} for st in stages]
+    assert evaluation.time_account({"stages": unclocked, "final": final})[
+        "stage_eval"]["lock_wait_seconds"] is None
+    md = evaluation.markdown({"m": {**_result(ps, 1.0), "stages": unclocked, "final": final}})
+    assert "| m | 0.8 | 0.1 | 1.0 | 0.7 | n/a | 0.9 | 0.5 | 0.1 | 5 (1) |" in md
     # A run made before the compile clock has no such table.
     old = [{k: v for k, v in s.items() if k != "compile"} for s in stages]
     assert evaluation.time_account({"stages": old, "final": final}) is None
