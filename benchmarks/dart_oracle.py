@@ -43,12 +43,11 @@ def main() -> None:
     runtime.configure()
     import dataclasses
 
-    import jax
     import numpy as np
 
     import tasks
     import train
-    from sc_jax.oracle import Oracle, OracleConfig
+    from sc_jax.oracle import Oracle, OracleConfig, episode_key
     from tasks import dataset, generate, runner
 
     demo = train.presets()["demo"][1]  # its data size and optimisation
@@ -84,7 +83,7 @@ def main() -> None:
                 o = Oracle(cfg)
                 t0 = time.time()
                 adapters, record = o.adapter(skill, seed)
-                key = jax.random.fold_in(jax.random.key(seed + 1), int(skill[1:]))
+                key = episode_key(seed, skill)
                 eps = runner.sample_episodes(env, key, args.episodes, "test")
                 res = o.rollout(env, key, eps, adapters)
                 row = {"skill": skill, "sigma": sig, "seed": seed,

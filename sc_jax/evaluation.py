@@ -130,9 +130,8 @@ def time_account(r: dict) -> dict | None:
     the final evaluation, each with the part JAX spent compiling (tracing, lowering, XLA
     compile or persistent-cache load; `sc_jax.runtime.compile_clock`) and the part spent
     waiting for another process to compile a rollout both need (None for runs made before
-    that was clocked), and how many XLA
-    programs JAX built (small ones included) and how many of them came from the persistent
-    cache. None for runs made before the clock."""
+    that was clocked), and how many XLA programs JAX built (small ones included) and how
+    many of them came from the persistent cache. None for runs made before the clock."""
     stages = r.get("stages", [])
     final = list(r.get("final", {}).values())
     if not stages or not all("compile" in s for s in stages):

@@ -61,6 +61,13 @@ def _fingerprint(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
+def episode_key(seed: int, skill: str):
+    """The PRNG key of the evaluation episodes of `skill` for oracle seed `seed`."""
+    import jax
+
+    return jax.random.fold_in(jax.random.key(seed + 1), int(skill[1:]))
+
+
 def skill_dir(out: str | Path, seed: int, skill: str) -> Path:
     """Where one seed's oracle of one skill is cached."""
     return Path(out) / f"seed{seed}" / skill
@@ -202,7 +209,7 @@ class Oracle:
             if cached.get("config") == config:
                 return cached
         env = tasks.make(skill)
-        key = jax.random.fold_in(jax.random.key(seed + 1), int(skill[1:]))
+        key = episode_key(seed, skill)
         episodes = runner.sample_episodes(env, key, c.episodes, c.split)
         t0 = time.time()
         ctx = {"variation": jnp.asarray(episodes.variation),
