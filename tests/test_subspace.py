@@ -153,7 +153,8 @@ def test_weights_match_numpy(mode):
 @given(sim=st.lists(st.floats(0.0, 1.0), min_size=1, max_size=16),
        gamma=st.floats(0.5, 50.0), mode=st.sampled_from(["paper", "official", "top"]))
 def test_weights_on_simplex_never_nan(sim, gamma, mode):
-    w = np.asarray(S.aggregation_weights(jnp.asarray(sim, jnp.float32), gamma, mode))
+    sim = np.asarray(sim, np.float32)  # what the function sees: 1 − 1e-16 rounds to 1.0
+    w = np.asarray(S.aggregation_weights(jnp.asarray(sim), gamma, mode))
     assert np.all(np.isfinite(w)) and np.all(w >= 0)
     np.testing.assert_allclose(w.sum(), 1.0, atol=1e-5)
     assert np.argmax(w) == np.argmax(sim) or np.isclose(w.max(), w[np.argmax(sim)])
