@@ -191,3 +191,13 @@ def compile_delta(before: dict, after: dict | None = None) -> dict:
     now = compile_clock() if after is None else after
     return {k: (round(now[k] - before.get(k, 0.0), 1) if k.endswith("_s")
                 else now[k] - before.get(k, 0)) for k in now}
+
+
+def compile_sum(accounts) -> dict:
+    """The sum of several `compile_delta` accounts (e.g. of processes that ran side by side:
+    process-seconds, not wall time); seconds rounded to 0.1."""
+    total = {k: (0.0 if k.endswith("_s") else 0) for k in _compile_totals}
+    for a in accounts:
+        for k, v in a.items():
+            total[k] = total.get(k, 0) + v
+    return {k: round(v, 1) if k.endswith("_s") else v for k, v in total.items()}

@@ -84,6 +84,16 @@ def test_compile_clock_counts_each_new_program_once():
     assert runtime.compile_delta(again)["programs"] == 1
 
 
+
+def test_compile_sum_adds_accounts_key_by_key():
+    a = {"trace_s": 1.25, "lower_s": 0.5, "backend_s": 3.0, "cache_load_s": 0.0, "programs": 2,
+         "cache_hits": 1, "lock_wait_s": 0.0}
+    b = {**a, "trace_s": 0.3, "programs": 5, "lock_wait_s": 2.0}
+    total = runtime.compile_sum([a, b])
+    assert total == {"trace_s": 1.6, "lower_s": 1.0, "backend_s": 6.0, "cache_load_s": 0.0,
+                     "programs": 7, "cache_hits": 2, "lock_wait_s": 2.0}
+    assert runtime.compile_sum([]) == {k: 0 for k in a}  # nothing generated: all zero
+
 _CACHED_CALL = """
 import sys, json
 from sc_jax import runtime
