@@ -104,13 +104,12 @@ def ensure_primitive_data(cfg: PretrainConfig, progress: bool = True,
                 print(f"generating {p.skill_id} ({p.scene}/{p.embodiment}): {why}",
                       file=sys.stderr)
             missing.append(p.skill_id)
+    from sc_jax import runtime
     from tasks import generate
 
     t0 = time.time()
     jobs = [(sid, cfg.episodes, cfg.seed, cfg.data_dir, progress and workers <= 1)
             for sid in missing]
-    from sc_jax import runtime
-
     accounts = [st["compile"] for st in generate.in_processes(_generate_primitive, jobs, workers)]
     seconds = time.time() - t0 if jobs else 0.0
     if compile_account is not None:
@@ -147,7 +146,7 @@ def pretrain(cfg: PretrainConfig, workers: int = 2) -> dict:
     import jax
     import optax
 
-    from sc_jax import checkpoint, training
+    from sc_jax import checkpoint, runtime, training
     from sc_jax import text as text_lib
     from tasks import primitives as prim
 
@@ -165,8 +164,6 @@ def pretrain(cfg: PretrainConfig, workers: int = 2) -> dict:
     val_host = training.host_samples([v for _, v in splits if v.num_episodes], encoder, chunk)
     train = training.to_device(train_host)
     val = training.to_device(val_host)
-
-    from sc_jax import runtime
 
     t_train, c_train = time.time(), runtime.compile_clock()
     key = jax.random.key(cfg.seed)
