@@ -84,7 +84,6 @@ def test_compile_clock_counts_each_new_program_once():
     assert runtime.compile_delta(again)["programs"] == 1
 
 
-
 def test_compile_sum_adds_accounts_key_by_key():
     a = {"trace_s": 1.25, "lower_s": 0.5, "backend_s": 3.0, "cache_load_s": 0.0, "programs": 2,
          "cache_hits": 1, "lock_wait_s": 0.0}
