@@ -36,7 +36,6 @@ import tempfile
 import time
 
 import jax
-import optax
 
 from sc_jax import policy as policy_lib
 from sc_jax import runtime, training
@@ -60,7 +59,7 @@ def op_kinds(trace: dict) -> tuple[collections.Counter, collections.Counter]:
 
 def main() -> None:
     runtime.configure()
-    from train_throughput import synthetic_samples  # this script's folder is on sys.path
+    from train_throughput import lora_problem  # this script's folder is on sys.path
 
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -68,11 +67,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--top", type=int, default=12)
     args = ap.parse_args()
-    cfg = policy_lib.PRESETS[args.preset]
-    data = synthetic_samples(cfg)
-    params = policy_lib.init_params(jax.random.key(0), cfg)
-    adapters = policy_lib.init_adapters(jax.random.key(1), cfg)
-    opt = optax.adam(1e-3)
+    cfg, data, params, adapters, opt = lora_problem(args.preset, nonzero=False)
     epoch = training.make_train_epoch(training.bc_loss(cfg), opt, args.batch,
                                       mesh=training.host_mesh(), donate=False)
     state = training.init_state(adapters, opt)

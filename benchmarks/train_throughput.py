@@ -65,14 +65,20 @@ def _ln(x, p, eps):
     return (x - m) * jax.lax.rsqrt(v + eps) * p["scale"] + p["bias"]
 
 
-def _dense(x, p, adapter=None, scale=0.0, gate=1.0):
+def _dense(x, p, adapter=None, scale=0.0, gate=1.0, merge=False):
     if adapter is None:
         return x @ p["kernel"] + p["bias"]
+    if merge:  # one product with W + s·g·AᵀBᵀ (Eq. 6 with the low-rank term folded into W)
+        return x @ (p["kernel"] + (scale * gate) * (adapter.A.T @ adapter.B.T)) + p["bias"]
     return lora.apply(x, p["kernel"], adapter, scale, gate) + p["bias"]
 
 
-def plain_apply(params, adapters, obs, instruction, config):
-    """`policy.apply` (batched, gates ≡ 1) without Flax: logits `[B, chunk, 5, bins]`."""
+def plain_apply(params, adapters, obs, instruction, config, merge=False):
+    """`policy.apply` (batched, gates ≡ 1) without Flax: logits `[B, chunk, 5, bins]`.
+
+    `merge`: every adapted map multiplies by `W + s·AᵀBᵀ` (formed once per step) instead of
+    adding `s·(x Aᵀ) Bᵀ` to `x W` (`lora.apply`): the same function, fewer and larger products.
+    """
     c = config
     b, n_obj = obs["objects"].shape[:2]
     d, h = c.d_model, c.num_heads
@@ -93,23 +99,25 @@ def plain_apply(params, adapters, obs, instruction, config):
     for i in range(c.num_layers):
         p, a = params[f"layer_{i}"], adapters[i]
         y = _ln(x, p["ln_attn"], c.layer_norm_eps)
-        q, k, v = (_dense(y, p[n], a[n], s).reshape(b, t, h, d // h) for n in ("q", "k", "v"))
+        q, k, v = (_dense(y, p[n], a[n], s, merge=merge).reshape(b, t, h, d // h)
+                   for n in ("q", "k", "v"))
         logits = jnp.einsum("bqhc,bkhc->bhqk", q, k) / math.sqrt(d // h)
         logits = jnp.where(valid[:, None, None, :] > 0, logits, jnp.finfo(logits.dtype).min)
         att = jnp.einsum("bhqk,bkhc->bqhc", jax.nn.softmax(logits, axis=-1), v)
-        x = x + _dense(att.reshape(b * t, d), p["o"], a["o"], s)
+        x = x + _dense(att.reshape(b * t, d), p["o"], a["o"], s, merge=merge)
         y = _ln(x, p["ln_mlp"], c.layer_norm_eps)
-        y = jax.nn.gelu(_dense(y, p["mlp_in"], a["mlp_in"], s))
-        x = x + _dense(y, p["mlp_out"], a["mlp_out"], s)
+        y = jax.nn.gelu(_dense(y, p["mlp_in"], a["mlp_in"], s, merge=merge))
+        x = x + _dense(y, p["mlp_out"], a["mlp_out"], s, merge=merge)
     out = _ln(x.reshape(b, t, d)[:, -c.chunk:].reshape(b * c.chunk, d), params["ln_out"],
               c.layer_norm_eps)
     head = adapters[-1].get(policy_lib.HEAD)
-    return _dense(out, params["action_head"], head, s).reshape(b, c.chunk, 5, c.num_bins)
+    return _dense(out, params["action_head"], head, s, merge=merge).reshape(
+        b, c.chunk, 5, c.num_bins)
 
 
-def plain_lora_loss(config):
+def plain_lora_loss(config, merge=False):
     def loss_fn(adapters, params, batch, key):
-        logits = plain_apply(params, adapters, batch.obs, batch.instruction, config)
+        logits = plain_apply(params, adapters, batch.obs, batch.instruction, config, merge)
         nll = policy_lib.batch_nll(logits, batch.actions, batch.valid, config)
         m = training.weighted_mean(nll, batch.weight)
         return m, {"nll": m}
@@ -118,6 +126,22 @@ def plain_lora_loss(config):
 
 
 # ----- measurement ---------------------------------------------------------------------------
+def lora_problem(preset: str = "default", nonzero: bool = True):
+    """The LoRA training problem these benchmarks time (also `train_profile.py`,
+    `train_variants.py`): `(config, samples, base params, adapters, Adam)`.
+
+    Synthetic samples (`CAPACITY` rows); rank-8 adapters from `policy.init_adapters`, shifted by
+    0.01 when `nonzero` (B ≠ 0, so the low-rank term is not trivially zero).
+    """
+    cfg = policy_lib.PRESETS[preset]
+    data = synthetic_samples(cfg)
+    params = policy_lib.init_params(jax.random.key(0), cfg)
+    adapters = policy_lib.init_adapters(jax.random.key(1), cfg)
+    if nonzero:
+        adapters = jax.tree.map(lambda x: x + 0.01, adapters)
+    return cfg, data, params, adapters, optax.adam(1e-3)
+
+
 def matmul_gflops(n: int = 2048, repeats: int = 5) -> dict:
     """f32 matmul GFLOP/s: one device alone, and every host device at once (sharded batch)."""
     devs = jax.local_devices()
@@ -156,12 +180,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--batch", type=int, default=128)
     args = ap.parse_args()
-    cfg = policy_lib.PRESETS[args.preset]
-    data = synthetic_samples(cfg)
-    params = policy_lib.init_params(jax.random.key(0), cfg)
-    adapters = policy_lib.init_adapters(jax.random.key(1), cfg)
-    adapters = jax.tree.map(lambda x: x + 0.01, adapters)  # B ≠ 0: a non-trivial check
-    opt = optax.adam(1e-3)
+    cfg, data, params, adapters, opt = lora_problem(args.preset)  # B ≠ 0: a non-trivial check
     mesh = training.host_mesh()
 
     # The plain forward is the Flax module's, on the same parameters.

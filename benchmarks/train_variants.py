@@ -1,0 +1,137 @@
+"""Candidate speed-ups of the LoRA training step, against the project's epoch in the same run.
+
+    python benchmarks/train_variants.py [--preset default] [--batch 128] [--repeats 8]
+
+Issue 5 asks for one skill's LoRA in ≤ 60 s at the default data size; S11 takes 88.5 s
+(`reports/lora_fit.json`), so the step would have to run ~1.5× as fast. Each variant below
+trains the same synthetic samples (`train_throughput.lora_problem`, 8192 rows, B ≠ 0) from the
+same state with the same keys, compiled first and then timed interleaved (A, B, C, …, A, B,
+C, …; the first round warms up):
+- `default`: `training.make_train_epoch(training.bc_loss(cfg))`, the minibatch sharded over
+  the host devices (what the oracle and the methods run);
+- `fast_math`: the same lowered epoch compiled with `xla_cpu_enable_fast_math` (per program,
+  through `compiler_options`: the MJX rollouts would keep their flags);
+- `eigen_one_thread`: the same with `xla_cpu_multi_thread_eigen=false` (the two host devices
+  already occupy both cores);
+- `one_psum`: the step under `jax.shard_map`, each device differentiating the sum of its rows'
+  losses over the global weight and the gradient reduced as one raveled vector — one
+  all-reduce per step instead of XLA:CPU's one per gradient array (`train_profile.py`: 17% of
+  the device time in the all-reduce and its rendezvous);
+- `plain` / `plain_merged`: the forward written in plain `jax.numpy` (`train_throughput.
+  plain_apply`), with the low-rank term added as `s·(x Aᵀ) Bᵀ` or folded into the kernel
+  (`W + s·AᵀBᵀ`, one product per adapted map); `plain_merged` is compared with `plain`.
+
+Prints one JSON object: per variant its median samples/s, the ratio to its baseline, and the
+largest difference of its per-step NLL from the baseline's over the epoch (0: the same
+arithmetic; ~1e-6: a reordering of float sums).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.flatten_util import ravel_pytree
+from jax.sharding import PartitionSpec as P
+
+from sc_jax import policy as policy_lib
+from sc_jax import runtime, training
+
+
+def one_psum_epoch(cfg, optimizer, batch_size: int, mesh):
+    """`make_train_epoch`'s epoch (same permutation, same steps) with one gradient all-reduce."""
+
+    def grads(adapters, params, batch):
+        w_all = jax.lax.psum(jnp.sum(batch.weight), "batch")
+
+        def loss(ad):
+            logits, _ = policy_lib.apply(params, ad, None, batch.obs, batch.instruction,
+                                         config=cfg)
+            nll = policy_lib.batch_nll(logits, batch.actions, batch.valid, cfg)
+            return jnp.sum(nll * batch.weight) / jnp.maximum(w_all, 1.0)
+
+        value, g = jax.value_and_grad(loss)(adapters)
+        flat, unravel = ravel_pytree(g)
+        total = jax.lax.psum(jnp.concatenate([flat, value[None]]), "batch")
+        return unravel(total[:-1]), total[-1]
+
+    sharded = jax.shard_map(grads, mesh=mesh, in_specs=(P(), P(), P("batch")),
+                            out_specs=(P(), P()), check_vma=False)
+
+    def epoch(state, frozen, data, key):
+        k_perm, _ = jax.random.split(key)
+        order = jnp.where(data.weight > 0, jax.random.uniform(k_perm, data.weight.shape), 2.0)
+        perm = jnp.argsort(order)
+
+        def body(state, i):
+            batch = training.gather(data, jax.lax.dynamic_slice(perm, (i * batch_size,),
+                                                                (batch_size,)))
+            g, nll = sharded(state.trainable, frozen, batch)
+            updates, opt_state = optimizer.update(g, state.opt_state, state.trainable)
+            trainable = optax.apply_updates(state.trainable, updates)
+            return training.TrainState(trainable, opt_state, state.step + 1), {"nll": nll}
+
+        return jax.lax.scan(body, state, jnp.arange(data.capacity // batch_size))
+
+    return jax.jit(epoch)
+
+
+def main() -> None:
+    runtime.configure()
+    from train_throughput import CAPACITY, lora_problem, plain_lora_loss  # same folder
+
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="default", choices=sorted(policy_lib.PRESETS))
+    ap.add_argument("--batch", type=int, default=128)
+    ap.add_argument("--repeats", type=int, default=8)
+    args = ap.parse_args()
+    cfg, data, params, adapters, opt = lora_problem(args.preset)
+    mesh = training.host_mesh()
+    state = training.init_state(adapters, opt)
+    key = jax.random.key(0)
+
+    def lowered(loss):
+        return training.make_train_epoch(loss, opt, args.batch, mesh=mesh,
+                                         donate=False).lower(state, params, data, key)
+
+    default = lowered(training.bc_loss(cfg))
+    compiled = {
+        "default": default.compile(),
+        "fast_math": default.compile(compiler_options={"xla_cpu_enable_fast_math": True}),
+        "eigen_one_thread": default.compile(
+            compiler_options={"xla_cpu_multi_thread_eigen": False}),
+        "one_psum": one_psum_epoch(cfg, opt, args.batch, mesh).lower(
+            state, params, data, key).compile(),
+        "plain": lowered(plain_lora_loss(cfg)).compile(),
+        "plain_merged": lowered(plain_lora_loss(cfg, merge=True)).compile(),
+    }
+    baseline = {k: "default" for k in compiled} | {"plain_merged": "plain"}
+    times = {k: [] for k in compiled}
+    nll = {}
+    for r in range(args.repeats + 1):
+        for name, exe in compiled.items():
+            t0 = time.perf_counter()
+            _, metrics = jax.block_until_ready(exe(state, params, data, key))
+            if r:
+                times[name].append(time.perf_counter() - t0)
+            nll[name] = np.asarray(metrics["nll"])
+    sps = {k: CAPACITY / float(np.median(v)) for k, v in times.items()}
+    print(json.dumps({
+        "preset": args.preset, "batch": args.batch, "devices": len(jax.local_devices()),
+        "samples": CAPACITY, "repeats": args.repeats,
+        "variants": {k: {"samples_per_s": round(sps[k]), "baseline": baseline[k],
+                         "ratio": round(sps[k] / sps[baseline[k]], 3),
+                         "max_nll_diff": float(np.max(np.abs(nll[k] - nll[baseline[k]])))}
+                     for k in compiled},
+        "note": "2 shared CPU cores: ratios within this run are meaningful, absolute rates "
+                "drift with the other processes' load"}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
