@@ -19,18 +19,16 @@ def test_primitives_generated_in_two_processes_equal_those_made_in_turn(tmp_path
     out = {}
     for workers in (2, 1):
         c = dataclasses.replace(cfg, data_dir=str(tmp_path / f"w{workers}"))
-        account = {}
-        demos, seconds = pretrain.ensure_primitive_data(c, progress=False, workers=workers,
-                                                        compile_account=account)
+        demos, seconds, account = pretrain.ensure_primitive_data(c, progress=False,
+                                                                 workers=workers)
         assert [d.skill_id for d in demos] == ["P1", "P4"] and seconds > 0
         # Each generator ran (compiled or loaded) at least its rollout program, in whichever
         # process it ran.
         assert account["programs"] >= 2, account
         out[workers] = demos
         # Present now: loaded, nothing generated.
-        account = {}
-        again, seconds = pretrain.ensure_primitive_data(c, progress=False, workers=workers,
-                                                        compile_account=account)
+        again, seconds, account = pretrain.ensure_primitive_data(c, progress=False,
+                                                                 workers=workers)
         assert seconds == 0.0 and [d.num_episodes for d in again] == [4, 4]
         assert account["programs"] == 0 and account["backend_s"] == 0.0
     for a, b in zip(out[2], out[1], strict=True):
