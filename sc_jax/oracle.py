@@ -181,13 +181,21 @@ class Oracle:
         return {"base": self.base_id, "episodes": c.episodes, "replan_every": c.replan_every,
                 "split": c.split, "seed": seed}
 
-    def rollout(self, env, key, episodes, adapters):
+    def context(self, env, episodes):
+        """The agent's per-episode context for `episodes` of `env` (instruction embeddings)."""
+        from sc_jax import agent
+
+        return agent.instruction_context(self.encoder, env.embodiment.name)(episodes)
+
+    def rollout(self, env, key, episodes, adapters, context=None):
         """The base with `adapters` acting in `episodes` of `env` (closed loop, instruction from
-        each episode's phrasing): `tasks.runner.RolloutResult`."""
+        each episode's phrasing): `tasks.runner.RolloutResult`. `context`: `self.context(env,
+        episodes)`, if the caller already has it."""
         from sc_jax import agent
         from tasks import runner
 
-        context = agent.instruction_context(self.encoder, env.embodiment.name)(episodes)
+        if context is None:
+            context = self.context(env, episodes)
         return runner.rollout(agent.make_agent(self.policy, self.cfg.replan_every), env, key,
                               len(episodes.variation), episodes=episodes,
                               params=agent.agent_params(self.params, adapters), context=context)
@@ -218,10 +226,11 @@ class Oracle:
                                 episodes=episodes, context=ctx)
         t_expert = time.time() - t0
         zero = jax.tree.map(jnp.zeros_like, adapters)  # exactly the base, same program
+        agent_ctx = self.context(env, episodes)  # the same instructions for both
         results = {}
         for name, ad in (("base", zero), ("oracle", adapters)):
             t0 = time.time()
-            res = self.rollout(env, key, episodes, ad)
+            res = self.rollout(env, key, episodes, ad, agent_ctx)
             results[name] = _rates(res, time.time() - t0)
         out = {"skill": skill, "name": env.name, "embodiment": env.embodiment.name,
                "role": env.role, "config": config, "expert": _rates(expert, t_expert),

@@ -79,3 +79,70 @@ def test_ur5_skills_take_their_own_data_size():
     assert oracle.train_episodes(cfg, "S13") == 50
     assert oracle.train_episodes(cfg, "S18") == 50
     assert oracle.train_episodes(oracle.OracleConfig(train_episodes=80), "S13") == 80
+
+
+def test_oracle_trains_evaluates_on_its_episodes_and_caches(tmp_path, monkeypatch):
+    """End to end on a tiny random base: train S13's LoRA, evaluate expert / base / oracle, and
+    check the rows against rollouts made here from the library's parts (the episodes of
+    `episode_key`, the agent, the instruction context), then that a rerun is served from the
+    cache without a rollout."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import tasks
+    from sc_jax import agent, checkpoint, pretrain
+    from sc_jax import policy as policy_lib
+    from sc_jax import text as text_lib
+    from tasks import generate, runner
+
+    pc = policy_lib.PRESETS["tiny"]
+    pre = dataclasses.replace(pretrain.PRESETS["demo"], policy=pc, out=str(tmp_path / "base"))
+    params = policy_lib.init_params(jax.random.key(7), pc)
+    checkpoint.save(pre.out, {"params": params}, kind=pretrain.KIND,
+                    config={"policy": dataclasses.asdict(pc), "pretrain": dataclasses.asdict(pre)})
+    generate.generate_skill("S13", 16, out=str(tmp_path / "demos"), batch=16, progress=False)
+    cfg = oracle.OracleConfig(
+        base=pre.out, demos=str(tmp_path / "demos"), out=str(tmp_path / "oracle"),
+        report=str(tmp_path / "oracle.md"), train_episodes=16, epochs=2, batch_size=64,
+        episodes=8, text_cache=str(tmp_path / "text_cache.npz"), progress=False)
+    orc = oracle.Oracle(cfg)
+    row = orc.evaluate("S13", seed=0)
+    adapters, record = orc.adapter("S13", seed=0)  # served from its checkpoint now
+    assert record == row["config"]["adapter"] and record["samples"] > 0
+    assert np.isfinite(record["final"]["nll"])
+    # Training moved B off its zero init (SPEC §2: B starts at 0).
+    assert max(float(jnp.max(jnp.abs(a.B))) for a in jax.tree.leaves(
+        adapters, is_leaf=lambda x: hasattr(x, "B"))) > 0
+
+    env = tasks.make("S13")
+    key = oracle.episode_key(0, "S13")
+    episodes = runner.sample_episodes(env, key, 8, "test")
+    ctx = agent.instruction_context(text_lib.TextEncoder(cache_path=cfg.text_cache), "ur5")(
+        episodes)
+    policy = agent.make_agent(pc, cfg.replan_every)
+    for name, ad in (("oracle", adapters), ("base", jax.tree.map(jnp.zeros_like, adapters))):
+        res = runner.rollout(policy, env, key, 8, episodes=episodes,
+                             params=agent.agent_params(params, ad), context=ctx)
+        assert row[name]["n"] == 8
+        assert row[name]["success"] == float(np.mean(res.success)), name
+        assert row[name]["mean_length"] == float(np.mean(res.length)), name
+    def expert_on(k):
+        eps = runner.sample_episodes(env, k, 8, "test")
+        return runner.rollout(runner.scripted_policy(env), env, k, 8, episodes=eps,
+                              context={"variation": jnp.asarray(eps.variation),
+                                       "mode": jnp.full((8,), runner.EXPERT, jnp.int32)})
+
+    expert = expert_on(key)
+    assert row["expert"]["success"] == float(np.mean(expert.success))
+    # The episode lengths identify the episodes: other episodes of the same skill differ.
+    assert row["expert"]["mean_length"] == float(np.mean(expert.length))
+    assert float(np.mean(expert_on(jax.random.key(99)).length)) != row["expert"]["mean_length"]
+
+    def no_rollout(*a, **k):
+        raise AssertionError("a cached evaluation ran a rollout")
+
+    monkeypatch.setattr(runner, "rollout", no_rollout)
+    assert oracle.Oracle(cfg).evaluate("S13", seed=0) == json.loads(json.dumps(row))
