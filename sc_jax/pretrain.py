@@ -63,15 +63,13 @@ def _generate_primitive(skill_id: str, episodes: int, seed: int, data_dir: str,
                         progress: bool) -> dict:
     """Generate and write one primitive's demonstrations; returns the generator's statistics
     and, under `"compile"` (not stored), this process's compile account of the generation."""
-    from sc_jax import runtime
     from tasks import dataset, generate
     from tasks import primitives as prim
 
     env = prim.make_primitive(skill_id)
-    c0 = runtime.compile_clock()
     arrays, lens, var, instr, stats = generate.generate_demos(
         env, episodes, seed=seed, batch=episodes, progress=progress)
-    compile_s = runtime.compile_delta(c0)
+    compile_s = stats.pop("compile")
     meta = {"name": env.name, "embodiment": env.embodiment.name, "seed": seed,
             "max_steps": env.max_episode_steps,
             "variation_keys": [v.key for v in env.variations], **stats}

@@ -27,12 +27,15 @@ def generate_demos(env, num_episodes: int, seed: int = 0, batch: int = 256,
     demonstrations visit states off the expert's path with the expert's correction as label.
 
     Returns `(arrays, episode_length, variation, instructions, stats)`; `arrays` holds the rows
-    of `tasks.dataset` (`proprio`, `objects`, `mask`, `action`).
+    of `tasks.dataset` (`proprio`, `objects`, `mask`, `action`); `stats["compile"]` is this
+    process's compile account of the generation (`sc_jax.runtime.compile_delta`; of
+    `seconds`: tracing, lowering, compiling), which callers keep out of the stored metadata.
     """
     import jax
     import jax.numpy as jnp
     from tqdm import tqdm
 
+    from sc_jax import runtime
     from tasks import dataset, runner
 
     if num_episodes <= 0:
@@ -45,7 +48,7 @@ def generate_demos(env, num_episodes: int, seed: int = 0, batch: int = 256,
     attempted = failed = diverged = 0
     bar = tqdm(total=num_episodes, desc=f"{env.skill_id} demos", unit="ep", disable=not progress,
                leave=False)
-    t0 = time.time()
+    t0, c0 = time.time(), runtime.compile_clock()
     while sum(len(x) for x in lens) < num_episodes and attempted < max_attempts:
         key, k = jax.random.split(key)
         ep = runner.sample_episodes(env, k, batch, split="train")
@@ -73,7 +76,8 @@ def generate_demos(env, num_episodes: int, seed: int = 0, batch: int = 256,
     lens_all = np.concatenate(lens)
     stats = {"attempted": attempted, "failed": failed, "diverged": diverged,
              "episodes": int(len(lens_all)), "seconds": round(time.time() - t0, 2),
-             "expert_success_rate": round(1 - failed / max(attempted, 1), 4)}
+             "expert_success_rate": round(1 - failed / max(attempted, 1), 4),
+             "compile": runtime.compile_delta(c0)}
     return arrays, lens_all, np.concatenate(variations), instructions, stats
 
 
@@ -104,16 +108,14 @@ def generate_skill(skill: str, episodes: int, out: str = DEFAULT_OUT, seed: int 
                    batch: int = 256, progress: bool = True, action_noise: float = 0.0) -> dict:
     """Generate and write one skill's dataset; returns its statistics."""
     import tasks
-    from sc_jax import runtime
     from tasks import dataset
     from tasks.embodiment import describe
 
     env = tasks.make(skill)
-    c0 = runtime.compile_clock()
     arrays, lens, var, instr, stats = generate_demos(env, episodes, seed, batch,
                                                      progress=progress,
                                                      action_noise=action_noise)
-    compile_s = runtime.compile_delta(c0)
+    compile_s = stats.pop("compile")
     if stats["episodes"] < episodes:
         print(f"warning: {env.skill_id}: only {stats['episodes']} of {episodes} episodes "
               f"succeeded in {stats['attempted']} attempts", file=sys.stderr)

@@ -67,6 +67,9 @@ def test_generate_writes_loadable_dataset(tmp_path, env):
     arrays, lens, var, instr, stats = generate.generate_demos(env, 12, seed=3, batch=16,
                                                               progress=False)
     assert stats["episodes"] == 12 and len(lens) == 12 and stats["attempted"] == 16
+    from sc_jax import runtime  # the generation's compile account, for the caller to keep apart
+
+    assert stats["compile"].keys() == runtime.compile_delta(runtime.compile_clock()).keys()
     assert arrays["action"].shape == (int(lens.sum()), 5)
     train = {p for v in env.variations for p in v.train}
     assert set(instr) <= train  # demonstrations use training phrasings only
