@@ -36,3 +36,34 @@ def test_primitives_generated_in_two_processes_equal_those_made_in_turn(tmp_path
         for k in ("proprio", "objects", "mask", "action", "episode_length", "variation"):
             np.testing.assert_array_equal(getattr(a, k), getattr(b, k), err_msg=f"{a.skill_id} {k}")
     assert dataset.load(str(tmp_path / "w2"), "P1").meta["seed"] == cfg.seed
+
+
+def test_pretrain_writes_a_base_that_loads_and_is_deterministic(tmp_path, monkeypatch):
+    """`pretrain.pretrain` end to end on two primitives and the tiny policy: the checkpoint loads
+    with its architecture, a second run refuses to clobber it, and `--overwrite` reuses the
+    demonstrations and trains the same base (same seed: the same parameters, bit for bit)."""
+    import jax
+    import pytest
+
+    from sc_jax import checkpoint
+    from sc_jax import policy as policy_lib
+
+    monkeypatch.setattr(prim, "PRIMITIVES",
+                        [p for p in prim.PRIMITIVES if p.skill_id in ("P1", "P4")])
+    pc = policy_lib.PRESETS["tiny"]
+    cfg = dataclasses.replace(
+        pretrain.PRESETS["demo"], policy=pc, episodes=4, epochs=2, batch_size=32, warmup_steps=2,
+        val_fraction=0.25, data_dir=str(tmp_path / "data"), out=str(tmp_path / "base"),
+        text_cache=str(tmp_path / "text_cache.npz"), progress=False)
+    first = pretrain.pretrain(cfg, workers=1)
+    assert first["episodes"] == {"P1": 4, "P4": 4} and first["val_samples"] > 0
+    assert first["generate_seconds"] > 0 and np.isfinite(first["train"]["nll"])
+    assert len(first["epoch_seconds"]) == 2 and np.isfinite(first["val"]["nll"])
+    params, stored, meta = pretrain.load_base(cfg.out, pc)
+    assert stored == pc and meta["config"]["summary"]["samples"] == first["samples"]
+    with pytest.raises(checkpoint.CheckpointError, match="--overwrite"):
+        pretrain.pretrain(cfg, workers=1)
+    again = pretrain.pretrain(dataclasses.replace(cfg, overwrite=True), workers=1)
+    assert again["generate_seconds"] == 0.0 and again["generate_compile"]["programs"] == 0
+    assert again["train"] == first["train"] and again["val"] == first["val"]
+    jax.tree.map(np.testing.assert_array_equal, params, pretrain.load_base(cfg.out)[0])
