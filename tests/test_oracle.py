@@ -79,6 +79,9 @@ def test_ur5_skills_take_their_own_data_size():
     assert oracle.train_episodes(cfg, "S13") == 50
     assert oracle.train_episodes(cfg, "S18") == 50
     assert oracle.train_episodes(oracle.OracleConfig(train_episodes=80), "S13") == 80
+    cfg = oracle.OracleConfig(epochs=8, real_epochs=60)
+    assert [oracle.train_epochs(cfg, s) for s in ("S1", "S12", "S13", "S18")] == [8, 8, 60, 60]
+    assert oracle.train_epochs(oracle.OracleConfig(epochs=8), "S13") == 8
 
 
 def test_oracle_trains_evaluates_on_its_episodes_and_caches(tmp_path, monkeypatch):
@@ -106,12 +109,14 @@ def test_oracle_trains_evaluates_on_its_episodes_and_caches(tmp_path, monkeypatc
     generate.generate_skill("S13", 16, out=str(tmp_path / "demos"), batch=16, progress=False)
     cfg = oracle.OracleConfig(
         base=pre.out, demos=str(tmp_path / "demos"), out=str(tmp_path / "oracle"),
-        report=str(tmp_path / "oracle.md"), train_episodes=16, epochs=2, batch_size=64,
+        report=str(tmp_path / "oracle.md"), train_episodes=16, epochs=2, real_epochs=3,
+        batch_size=64,
         episodes=8, text_cache=str(tmp_path / "text_cache.npz"), progress=False)
     orc = oracle.Oracle(cfg)
     row = orc.evaluate("S13", seed=0)
     adapters, record = orc.adapter("S13", seed=0)  # served from its checkpoint now
     assert record == row["config"]["adapter"] and record["samples"] > 0
+    assert len(record["epoch_seconds"]) == 3  # S13 is a UR5 skill: `real_epochs`
     assert np.isfinite(record["final"]["nll"])
     # Training moved B off its zero init (SPEC §2: B starts at 0).
     assert max(float(jnp.max(jnp.abs(a.B))) for a in jax.tree.leaves(
