@@ -26,7 +26,6 @@ partitioner reduces each gradient where its dot makes it) and ran 0.92–0.94× 
 
 from __future__ import annotations
 
-import argparse
 import collections
 import glob
 import gzip
@@ -37,7 +36,6 @@ import time
 
 import jax
 
-from sc_jax import policy as policy_lib
 from sc_jax import runtime, training
 
 WRAPPERS = ("ThunkExecutor", "ThreadpoolListener", "Wait", "$", "conditional", "while", "call",
@@ -59,12 +57,9 @@ def op_kinds(trace: dict) -> tuple[collections.Counter, collections.Counter]:
 
 def main() -> None:
     runtime.configure()
-    from train_throughput import lora_problem  # this script's folder is on sys.path
+    from train_throughput import lora_problem, problem_parser  # this script's folder
 
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--preset", default="default", choices=sorted(policy_lib.PRESETS))
-    ap.add_argument("--batch", type=int, default=128)
+    ap = problem_parser(__doc__)
     ap.add_argument("--top", type=int, default=12)
     args = ap.parse_args()
     cfg, data, params, adapters, opt = lora_problem(args.preset, nonzero=False)

@@ -126,6 +126,15 @@ def plain_lora_loss(config, merge=False):
 
 
 # ----- measurement ---------------------------------------------------------------------------
+def problem_parser(doc: str) -> argparse.ArgumentParser:
+    """The command line the training benchmarks share: `--preset` (policy) and `--batch`."""
+    ap = argparse.ArgumentParser(description=doc,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="default", choices=sorted(policy_lib.PRESETS))
+    ap.add_argument("--batch", type=int, default=128)
+    return ap
+
+
 def lora_problem(preset: str = "default", nonzero: bool = True):
     """The LoRA training problem these benchmarks time (also `train_profile.py`,
     `train_variants.py`): `(config, samples, base params, adapters, Adam)`.
@@ -174,11 +183,8 @@ def step_flops(loss, trainable, frozen, batch, batch_size: int) -> float:
 
 def main() -> None:
     runtime.configure()  # before the first JAX computation: XLA flags, 2 host devices
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--preset", default="default", choices=sorted(policy_lib.PRESETS))
+    ap = problem_parser(__doc__)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--batch", type=int, default=128)
     args = ap.parse_args()
     cfg, data, params, adapters, opt = lora_problem(args.preset)  # B ≠ 0: a non-trivial check
     mesh = training.host_mesh()

@@ -28,7 +28,6 @@ arithmetic; ~1e-6: a reordering of float sums).
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 
@@ -83,12 +82,9 @@ def one_psum_epoch(cfg, optimizer, batch_size: int, mesh):
 
 def main() -> None:
     runtime.configure()
-    from train_throughput import CAPACITY, lora_problem, plain_lora_loss  # same folder
+    from train_throughput import CAPACITY, lora_problem, plain_lora_loss, problem_parser
 
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--preset", default="default", choices=sorted(policy_lib.PRESETS))
-    ap.add_argument("--batch", type=int, default=128)
+    ap = problem_parser(__doc__)
     ap.add_argument("--repeats", type=int, default=8)
     args = ap.parse_args()
     cfg, data, params, adapters, opt = lora_problem(args.preset)
