@@ -178,12 +178,18 @@ def test_batch_equals_per_sample_and_vmap(setup):
     out, aux = P.apply(params, ad, None, obs, emb, config=CFG)
     assert out.shape == (3, CFG.chunk, 5, CFG.num_bins) and aux["gates"].shape == (3, 2)
     assert aux["hidden_means"].shape == (3, 2, CFG.d_model) and aux["trace"].shape == (3, 4, 3)
+    # The three ways differ only in float32 summation order (the kernels XLA picks per shape:
+    # 1.6e-5 on logits of magnitude ~10 on one CPU), so the tolerance is 1e-4 as in the mixture
+    # test above; a batching bug that mixed samples would differ by the spread between samples,
+    # checked here to be far above it.
+    tol = 1e-4
+    assert float(jnp.max(jnp.abs(out[0] - out[1]))) > 100 * tol
     vm = jax.vmap(lambda o, e: P.apply(params, ad, None, o, e, config=CFG)[0])(obs, emb)
-    np.testing.assert_allclose(vm, out, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(vm, out, rtol=tol, atol=tol)
     for i in range(3):
         oi = jax.tree.map(lambda x, i=i: x[i], obs)
         np.testing.assert_allclose(out[i], P.apply(params, ad, None, oi, emb[i], config=CFG)[0],
-                                   rtol=1e-5, atol=1e-5)
+                                   rtol=tol, atol=tol)
 
 
 def test_gate_nets_per_sample_in_a_batch(setup):
