@@ -110,8 +110,7 @@ def test_oracle_trains_evaluates_on_its_episodes_and_caches(tmp_path, monkeypatc
     cfg = oracle.OracleConfig(
         base=pre.out, demos=str(tmp_path / "demos"), out=str(tmp_path / "oracle"),
         report=str(tmp_path / "oracle.md"), train_episodes=16, epochs=2, real_epochs=3,
-        batch_size=64,
-        episodes=8, text_cache=str(tmp_path / "text_cache.npz"), progress=False)
+        batch_size=64, episodes=8, text_cache=str(tmp_path / "text_cache.npz"), progress=False)
     orc = oracle.Oracle(cfg)
     row = orc.evaluate("S13", seed=0)
     adapters, record = orc.adapter("S13", seed=0)  # served from its checkpoint now
@@ -134,6 +133,7 @@ def test_oracle_trains_evaluates_on_its_episodes_and_caches(tmp_path, monkeypatc
         assert row[name]["n"] == 8
         assert row[name]["success"] == float(np.mean(res.success)), name
         assert row[name]["mean_length"] == float(np.mean(res.length)), name
+
     def expert_on(k):
         eps = runner.sample_episodes(env, k, 8, "test")
         return runner.rollout(runner.scripted_policy(env), env, k, 8, episodes=eps,
