@@ -404,7 +404,7 @@ def train(cfg: RunConfig) -> int:
         progress = {"stream_hash": h, "config": config_dict(cfg), "methods": {}}
         write_json_atomic(prog_path, progress)
     log = Log(run / "log.jsonl")
-    log("start", config=config_dict(cfg), resume=cfg.resume)
+    log("start", config=config_dict(cfg), resume=cfg.resume, machine=runtime.machine())
 
     from sc_jax.text import TextEncoder
 

@@ -67,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps({"skill": s, **rows[s]}), file=sys.stderr, flush=True)
     totals = [r["total_s"] for r in rows.values()]
     print(json.dumps({
+        "machine": runtime.machine(),
         "config": {"sim_episodes": data.sim_episodes, "real_episodes": data.real_episodes,
                    "epochs": opt.epochs, "lr": opt.lr, "batch_size": opt.batch_size},
         "skills": rows, "median_total_s": statistics.median(totals), "max_total_s": max(totals),

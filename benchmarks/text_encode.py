@@ -116,6 +116,7 @@ def main() -> None:
         plain_encode(encoder, texts)
 
     result = {
+        "machine": runtime.machine(),
         "n_texts": args.n,
         "repeats": args.repeats,
         "devices": len(encoder.devices),

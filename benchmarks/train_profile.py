@@ -82,6 +82,7 @@ def main() -> None:
     total = sum(dur.values())
     reduces = re.findall(r"all-reduce(?:\.\d+)? = (\([^)]*\)|\S+) all-reduce", exe.as_text())
     print(json.dumps({
+        "machine": runtime.machine(),
         "preset": args.preset, "batch": args.batch, "devices": len(jax.local_devices()),
         "samples": int(data.capacity), "epoch_s": round(epoch_s, 3),
         "device_ms": round(total / 1e3, 1),

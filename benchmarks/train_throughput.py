@@ -226,6 +226,7 @@ def main() -> None:
     mm = matmul_gflops()
     achieved = {k: sps[k] * flops[k] / 1e9 for k in ("lora", "full")}
     print(json.dumps({
+        "machine": runtime.machine(),
         "preset": args.preset, "config": cfg.__dict__, "batch": args.batch,
         "devices": len(jax.local_devices()),
         "samples_per_s": {"lora": round(sps["lora"]), "full": round(sps["full"])},

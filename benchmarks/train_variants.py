@@ -119,6 +119,7 @@ def main() -> None:
             nll[name] = np.asarray(metrics["nll"])
     sps = {k: CAPACITY / float(np.median(v)) for k, v in times.items()}
     print(json.dumps({
+        "machine": runtime.machine(),
         "preset": args.preset, "batch": args.batch, "devices": len(jax.local_devices()),
         "samples": CAPACITY, "repeats": args.repeats,
         "variants": {k: {"samples_per_s": round(sps[k]), "baseline": baseline[k],

@@ -75,6 +75,33 @@ def configure(host_devices: int = 2, cache_dir: str | Path | None = DEFAULT_CACH
     _configured = True
 
 
+def machine(cpuinfo: str | Path = "/proc/cpuinfo") -> dict:
+    """What the numbers were measured on: CPU model and its vector extensions, cores, versions.
+
+    float32 results move at rounding size between CPUs (XLA picks kernels by the vector units:
+    an AMD EPYC with AVX2 only gave a batched and a per-sample forward 1.6e-5 apart where earlier
+    machines agreed to 1e-5), so benchmarks and run logs record it beside their numbers.
+    """
+    import platform
+
+    import jax
+
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path(cpuinfo).read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and model in ("", platform.machine()):
+                model = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = set(value.split())
+    except OSError:
+        pass
+    simd = [f for f in ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_bf16", "amx_tile")
+            if f in flags]
+    return {"cpu": model, "simd": simd, "cores": os.cpu_count(),
+            "python": platform.python_version(), "jax": jax.__version__}
+
+
 def map_count() -> int | None:
     """Memory mappings of this process (None where `/proc` does not exist)."""
     try:

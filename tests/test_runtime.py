@@ -1,7 +1,9 @@
-"""`sc_jax.runtime`: the memory-map guard that keeps long runs under `vm.max_map_count`, and the
-compile clock."""
+"""`sc_jax.runtime`: the memory-map guard that keeps long runs under `vm.max_map_count`, the
+compile clock, and the machine record."""
 
+import json
 import mmap
+import os
 import sys
 
 import jax
@@ -117,3 +119,17 @@ def test_compile_clock_sees_persistent_cache_loads(tmp_path):
     cold, warm = call(), call()  # two fresh processes sharing one cache directory
     assert cold["programs"] == warm["programs"] == 1
     assert cold["cache_hits"] == 0 and warm["cache_hits"] == 1
+
+
+def test_machine_reads_model_and_vector_units(tmp_path):
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nmodel name\t: Test CPU 9000\n"
+                    "flags\t\t: fpu sse4_2 avx avx2 fma\n\n"
+                    "processor\t: 1\nmodel name\t: Test CPU 9000\nflags\t\t: fpu avx512f\n")
+    m = runtime.machine(info)
+    # The first processor's entries; the extensions in a fixed order, unknown flags dropped.
+    assert m["cpu"] == "Test CPU 9000" and m["simd"] == ["sse4_2", "avx", "avx2", "fma"]
+    assert m["cores"] == os.cpu_count() and m["jax"] == jax.__version__
+    gone = runtime.machine(tmp_path / "missing")  # no /proc: the platform's name, no flags
+    assert gone["simd"] == [] and isinstance(gone["cpu"], str)
+    json.dumps(m)
