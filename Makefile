@@ -3,6 +3,8 @@
 PYTHON ?= python3.11
 VENV   := .venv
 PY     := $(VENV)/bin/python
+# pytest-xdist workers for `make test`: cold XLA compiles run on one core each.
+TEST_WORKERS ?= 2
 
 .PHONY: setup demo test lint clean
 
@@ -21,7 +23,7 @@ demo: setup
 
 test: setup
 	$(PY) -m ruff check .
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup tests
 
 lint: setup
 	$(PY) -m ruff check .

@@ -76,22 +76,21 @@ def skill_dir(out: str | Path, seed: int, skill: str) -> Path:
     return Path(out) / f"seed{seed}" / skill
 
 
-def train_episodes(cfg: OracleConfig, skill: str) -> int:
-    """Demonstrations the oracle of `skill` trains on (by embodiment)."""
+def _by_embodiment(skill: str, franka: int, ur5: int | None) -> int:
+    """`ur5` for a UR5 skill when it is set, else `franka` (the oracle's per-embodiment knobs)."""
     import tasks
 
-    if tasks.info(skill).embodiment == "ur5" and cfg.real_train_episodes is not None:
-        return cfg.real_train_episodes
-    return cfg.train_episodes
+    return ur5 if tasks.info(skill).embodiment == "ur5" and ur5 is not None else franka
+
+
+def train_episodes(cfg: OracleConfig, skill: str) -> int:
+    """Demonstrations the oracle of `skill` trains on (by embodiment)."""
+    return _by_embodiment(skill, cfg.train_episodes, cfg.real_train_episodes)
 
 
 def train_epochs(cfg: OracleConfig, skill: str) -> int:
     """Epochs the oracle of `skill` trains for (by embodiment)."""
-    import tasks
-
-    if tasks.info(skill).embodiment == "ur5" and cfg.real_epochs is not None:
-        return cfg.real_epochs
-    return cfg.epochs
+    return _by_embodiment(skill, cfg.epochs, cfg.real_epochs)
 
 
 def available_skills(demos: str) -> list[str]:

@@ -84,28 +84,23 @@ def test_ur5_skills_take_their_own_data_size():
     assert oracle.train_epochs(oracle.OracleConfig(epochs=8), "S13") == 8
 
 
-def test_oracle_trains_evaluates_on_its_episodes_and_caches(tmp_path, monkeypatch):
+def test_oracle_trains_evaluates_on_its_episodes_and_caches(tmp_path, monkeypatch, tiny_base):
     """End to end on a tiny random base: train S13's LoRA, evaluate expert / base / oracle, and
     check the rows against rollouts made here from the library's parts (the episodes of
     `episode_key`, the agent, the instruction context), then that a rerun is served from the
     cache without a rollout."""
-    import dataclasses
 
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     import tasks
-    from sc_jax import agent, checkpoint, pretrain
-    from sc_jax import policy as policy_lib
+    from sc_jax import agent, pretrain
     from sc_jax import text as text_lib
     from tasks import generate, runner
 
-    pc = policy_lib.PRESETS["tiny"]
-    pre = dataclasses.replace(pretrain.PRESETS["demo"], policy=pc, out=str(tmp_path / "base"))
-    params = policy_lib.init_params(jax.random.key(7), pc)
-    checkpoint.save(pre.out, {"params": params}, kind=pretrain.KIND,
-                    config={"policy": dataclasses.asdict(pc), "pretrain": dataclasses.asdict(pre)})
+    pre = tiny_base(tmp_path / "base")
+    params, pc, _ = pretrain.load_base(pre.out)
     generate.generate_skill("S13", 16, out=str(tmp_path / "demos"), batch=16, progress=False)
     cfg = oracle.OracleConfig(
         base=pre.out, demos=str(tmp_path / "demos"), out=str(tmp_path / "oracle"),

@@ -18,7 +18,7 @@ from test_subspace import _np_weights  # the NumPy Eq. 11 reference
 
 import tasks
 import train as train_mod
-from sc_jax import checkpoint, knowledge, pretrain, training
+from sc_jax import knowledge, pretrain, training
 from sc_jax import lora as lora_lib
 from sc_jax import policy as policy_lib
 from sc_jax.methods import base
@@ -30,15 +30,10 @@ STREAM = ("S13", "S1")
 
 
 @pytest.fixture(scope="module")
-def toy(tmp_path_factory):
+def toy(tmp_path_factory, tiny_base):
     """A tiny random base, the toy run config and the uninterrupted run (both methods)."""
     root = tmp_path_factory.mktemp("stream")
-    pc = policy_lib.PRESETS["tiny"]
-    pre = dataclasses.replace(pretrain.PRESETS["demo"], policy=pc, out=str(root / "base"))
-    params = policy_lib.init_params(jax.random.key(7), pc)
-    checkpoint.save(pre.out, {"params": params}, kind=pretrain.KIND,
-                    config={"policy": dataclasses.asdict(pc),
-                            "pretrain": dataclasses.asdict(pre)})
+    pre = tiny_base(root / "base")
     cfg = dataclasses.replace(
         train_mod.presets()["tiny"][1], run=str(root / "full"), pretrain=pre,
         data=train_mod.DataConfig(root=str(root / "demos"), sim_episodes=16, real_episodes=16,
