@@ -18,8 +18,8 @@ def pytest_collection_modifyitems(items):
     """`make test` runs the suite on two pytest-xdist workers (`-n 2 --dist loadgroup`). A test's
     group is its file, so a module-scoped fixture (test_stream.py's toy run) and a file's
     in-process compiles are made on one worker only; a test of a parametrized module-scoped
-    fixture is grouped by its parameter too (test_tasks.py: one group per skill, so the 18
-    scripted-rollout compiles, most of the suite's time, spread over both workers)."""
+    fixture is grouped by its parameter too (test_tasks.py: one group per skill, so its 18
+    scripted-rollout compiles, a third of the suite's worker time, spread over both)."""
     for item in items:
         if item.get_closest_marker("xdist_group") is not None:
             continue

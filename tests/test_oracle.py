@@ -89,7 +89,6 @@ def test_oracle_trains_evaluates_on_its_episodes_and_caches(tmp_path, monkeypatc
     check the rows against rollouts made here from the library's parts (the episodes of
     `episode_key`, the agent, the instruction context), then that a rerun is served from the
     cache without a rollout."""
-
     import jax
     import jax.numpy as jnp
     import numpy as np
