@@ -3,7 +3,7 @@
 PYTHON ?= python3.11
 VENV   := .venv
 PY     := $(VENV)/bin/python
-# pytest-xdist workers for `make test`: cold XLA compiles run on one core each.
+# pytest-xdist workers for `make test` (the suite is bound by cold XLA compiles; README).
 TEST_WORKERS ?= 2
 
 .PHONY: setup demo test lint clean

@@ -86,16 +86,15 @@ def machine(cpuinfo: str | Path = "/proc/cpuinfo") -> dict:
 
     import jax
 
-    model, flags = platform.processor() or platform.machine(), set()
+    first = {}  # the first processor's entries
     try:
         for line in Path(cpuinfo).read_text().splitlines():
             key, _, value = line.partition(":")
-            if key.strip() == "model name" and model in ("", platform.machine()):
-                model = value.strip()
-            elif key.strip() == "flags" and not flags:
-                flags = set(value.split())
+            first.setdefault(key.strip(), value.strip())
     except OSError:
         pass
+    model = first.get("model name") or platform.processor() or platform.machine()
+    flags = set(first.get("flags", "").split())
     simd = [f for f in ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_bf16", "amx_tile")
             if f in flags]
     return {"cpu": model, "simd": simd, "cores": os.cpu_count(),
