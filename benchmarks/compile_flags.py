@@ -1,6 +1,11 @@
-"""Cold compile time vs run time of the two rollout programs a skill costs, per XLA flag set.
+"""Cold compile time vs run time of the two rollout programs a skill costs, per XLA flag set
+and per Cholesky of `tasks.mjx_patch`.
 
     python benchmarks/compile_flags.py [--skills S6 S11] [--episodes 200] [--flags "" "--xla_…"]
+    python benchmarks/compile_flags.py --flags "" --cholesky unrolled loop
+
+`--cholesky unrolled` is the factor and solves `tasks.mjx_patch` used before 2026-12-18,
+written out over the matrix size in Python (kept here as a baseline); `loop` is the library's.
 
 A clean `make demo` compiles every program once (empty persistent cache): per skill the
 scripted-expert rollout that records demonstrations and the agent's rollout (SR_gt, final
@@ -27,12 +32,55 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def _child(skills: list[str], episodes: int, repeats: int) -> None:
+def _install_unrolled() -> None:
+    """The earlier `tasks.mjx_patch` factor and solves: Python loops over the matrix size."""
+    import jax.numpy as jnp
+
+    from tasks import mjx_patch
+
+    def cholesky_lower(a):
+        n = a.shape[-1]
+        tiny = jnp.finfo(a.dtype).tiny
+        lower = jnp.zeros_like(a)
+        for j in range(n):
+            v = a[j:, j] - lower[j:, :j] @ lower[j, :j]
+            d = jnp.sqrt(jnp.maximum(v[0], tiny))
+            lower = lower.at[j:, j].set(v / d)
+        return lower
+
+    def solve_lower(lower, b):
+        rows = []
+        for i in range(lower.shape[-1]):
+            acc = b[i]
+            if i:
+                acc = acc - jnp.tensordot(lower[i, :i], jnp.stack(rows), axes=1)
+            rows.append(acc / lower[i, i])
+        return jnp.stack(rows)
+
+    def solve_upper(upper, b):
+        n = upper.shape[-1]
+        rows = [None] * n
+        for i in reversed(range(n)):
+            acc = b[i]
+            if i < n - 1:
+                acc = acc - jnp.tensordot(upper[i, i + 1:], jnp.stack(rows[i + 1:]), axes=1)
+            rows[i] = acc / upper[i, i]
+        return jnp.stack(rows)
+
+    mjx_patch.cholesky_lower = cholesky_lower
+    mjx_patch._solve_lower = solve_lower
+    mjx_patch._solve_upper = solve_upper
+
+
+def _child(skills: list[str], episodes: int, repeats: int, cholesky: str) -> None:
     from sc_jax import runtime
 
     runtime.configure(cache_dir=os.environ["SC_BENCH_CACHE"])
     import jax
     import jax.numpy as jnp
+
+    if cholesky == "unrolled":
+        _install_unrolled()
 
     import tasks
     from sc_jax import agent
@@ -59,9 +107,11 @@ def _child(skills: list[str], episodes: int, repeats: int) -> None:
                 params=params, context=agent_ctx),
         }
         for name, call in calls.items():
+            c0 = runtime.compile_clock()
             t0 = time.perf_counter()
             res = call()
             first = time.perf_counter() - t0
+            clock = runtime.compile_delta(c0)
             runs = []
             for _ in range(repeats):
                 t0 = time.perf_counter()
@@ -70,7 +120,9 @@ def _child(skills: list[str], episodes: int, repeats: int) -> None:
             run = statistics.median(runs)
             out[name] = {"first_s": round(first, 2), "run_s": round(run, 3),
                          "compile_s": round(first - run, 2),
-                         "success": float(res.success.mean())}
+                         "trace_s": clock["trace_s"], "backend_s": clock["backend_s"],
+                         "success": float(res.success.mean()),
+                         "steps": int(res.length.sum())}
         print(json.dumps(out), flush=True)
 
 
@@ -84,40 +136,49 @@ def main(argv: list[str] | None = None) -> int:
                    default=["", "--xla_backend_optimization_level=0",
                             "--xla_llvm_disable_expensive_passes=true"],
                    help="extra XLA_FLAGS per flag set; the first is the baseline")
+    p.add_argument("--cholesky", nargs="+", default=["loop"], choices=["loop", "unrolled"],
+                   help="tasks.mjx_patch factor per run (crossed with --flags); the first "
+                        "(cholesky, flags) pair is the baseline")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
-        _child(args.skills, args.episodes, args.repeats)
+        _child(args.skills, args.episodes, args.repeats, args.cholesky[0])
         return 0
     rows: dict[str, dict] = {}
-    for flags in args.flags:
+    variants = [(c, f) for c in args.cholesky for f in args.flags]
+    for cholesky, flags in variants:
+        name = f"{cholesky} {flags}".strip()
         with tempfile.TemporaryDirectory() as cache:
             env = {**os.environ, "SC_BENCH_CACHE": cache,
                    "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()}
             proc = subprocess.run(
                 [sys.executable, __file__, "--child", "--skills", *args.skills,
-                 "--episodes", str(args.episodes), "--repeats", str(args.repeats)],
+                 "--episodes", str(args.episodes), "--repeats", str(args.repeats),
+                 "--cholesky", cholesky],
                 env=env, capture_output=True, text=True)
             if proc.returncode:
-                print(json.dumps({"flags": flags, "error": proc.stderr[-2000:]}), flush=True)
+                print(json.dumps({"cholesky": cholesky, "flags": flags,
+                                  "error": proc.stderr[-2000:]}), flush=True)
                 continue
             for line in proc.stdout.strip().splitlines():
-                row = {"flags": flags, **json.loads(line)}
+                row = {"cholesky": cholesky, "flags": flags, **json.loads(line)}
                 print(json.dumps(row), flush=True)
-                rows.setdefault(flags, {})[row["skill"]] = row
-    base = rows.get(args.flags[0])
+                rows.setdefault(name, {})[row["skill"]] = row
+    base = rows.get(f"{variants[0][0]} {variants[0][1]}".strip())
     if base:
         summary = {}
-        for flags, per in rows.items():
+        for name, per in rows.items():
             tot = {k: sum(per[s][prog][k] for s in per for prog in ("expert_record", "agent"))
                    for k in ("compile_s", "run_s")}
             ref = {k: sum(base[s][prog][k] for s in base for prog in ("expert_record", "agent"))
                    for k in ("compile_s", "run_s")}
-            summary[flags or "(default)"] = {
+            summary[name] = {
                 "compile_s": round(tot["compile_s"], 1), "run_s": round(tot["run_s"], 2),
                 "compile_ratio": round(tot["compile_s"] / ref["compile_s"], 3),
                 "run_ratio": round(tot["run_s"] / ref["run_s"], 3)}
-        print(json.dumps({"summary": summary}), flush=True)
+        from sc_jax import runtime
+
+        print(json.dumps({"summary": summary, "machine": runtime.machine()}), flush=True)
     return 0
 
 

@@ -4,8 +4,8 @@ Why: on this machine (jax 0.10.2, mujoco-mjx 3.17.0, 2 CPU cores) a vmapped MJX 
 is ≥ ~384 never returns when it reaches `jax.scipy.linalg.cho_factor`: both XLA worker threads
 wait inside the batched LAPACK `potrf` custom call and no CPU is used (`../shared/MJX_NOTES.md`;
 reproduced here with the Newton solver at batch 1024). MJX factors small dense matrices (the
-mass matrix, `nv × nv`, and the Newton Hessian) every step; an unrolled column-by-column
-Cholesky over `nv ≤ ~40` is plain fused arithmetic, has no such lock, and is not slower.
+mass matrix, `nv × nv`, and the Newton Hessian) every step; a column-by-column Cholesky in
+plain `jax.numpy` has no such lock, and is not slower.
 
 `install()` swaps the `jax` name seen by the three MJX modules that call `cho_factor` /
 `cho_solve` (`smooth`, `solver`, `forward`) for a proxy whose `scipy.linalg` has these two
@@ -25,39 +25,45 @@ _PATCHED_MODULES = ("smooth", "solver", "forward")
 def cholesky_lower(a: jax.Array) -> jax.Array:
     """Lower Cholesky factor `L` of a symmetric positive-definite `a: [n, n]` (`a = L Lᵀ`).
 
-    Unrolled over the n columns; a non-positive pivot is clamped to the smallest normal float
-    rather than producing NaN (LAPACK would report failure; MJX's matrices are SPD).
+    A `lax.fori_loop` over the n columns on full-size arrays (column j is `a[:, j] - L L[j]`,
+    kept from row j down; columns ≥ j of `L` are still zero). One loop body, whatever n:
+    written unrolled over the columns, it cost a skill's rollout program 24% more compile and
+    ran 1.15× slower at batch 1024 (`benchmarks/compile_flags.py --cholesky unrolled loop`).
+    A non-positive pivot is clamped to the smallest normal float rather than producing NaN
+    (LAPACK would report failure; MJX's matrices are SPD).
     """
+    a = jnp.asarray(a)
     n = a.shape[-1]
     tiny = jnp.finfo(a.dtype).tiny
-    lower = jnp.zeros_like(a)
-    for j in range(n):
-        v = a[j:, j] - lower[j:, :j] @ lower[j, :j]
-        d = jnp.sqrt(jnp.maximum(v[0], tiny))
-        lower = lower.at[j:, j].set(v / d)
-    return lower
+    rows = jnp.arange(n)
+
+    def column(j, lower):
+        v = a[:, j] - lower @ lower[j]
+        d = jnp.sqrt(jnp.maximum(v[j], tiny))
+        return lower.at[:, j].set(jnp.where(rows >= j, v / d, 0.0))
+
+    return jax.lax.fori_loop(0, n, column, jnp.zeros_like(a))
 
 
 def _solve_lower(lower: jax.Array, b: jax.Array) -> jax.Array:
+    """`lower⁻¹ b` by forward substitution (rows of `y` not yet solved are zero)."""
     n = lower.shape[-1]
-    rows = []
-    for i in range(n):
-        acc = b[i]
-        if i:
-            acc = acc - jnp.tensordot(lower[i, :i], jnp.stack(rows), axes=1)
-        rows.append(acc / lower[i, i])
-    return jnp.stack(rows)
+
+    def row(i, y):
+        return y.at[i].set((b[i] - jnp.tensordot(lower[i], y, axes=1)) / lower[i, i])
+
+    return jax.lax.fori_loop(0, n, row, jnp.zeros_like(b))
 
 
 def _solve_upper(upper: jax.Array, b: jax.Array) -> jax.Array:
+    """`upper⁻¹ b` by back substitution."""
     n = upper.shape[-1]
-    rows: list[jax.Array] = [None] * n  # type: ignore[list-item]
-    for i in reversed(range(n)):
-        acc = b[i]
-        if i < n - 1:
-            acc = acc - jnp.tensordot(upper[i, i + 1 :], jnp.stack(rows[i + 1 :]), axes=1)
-        rows[i] = acc / upper[i, i]
-    return jnp.stack(rows)
+
+    def row(k, x):
+        i = n - 1 - k
+        return x.at[i].set((b[i] - jnp.tensordot(upper[i], x, axes=1)) / upper[i, i])
+
+    return jax.lax.fori_loop(0, n, row, jnp.zeros_like(b))
 
 
 def cho_factor(a: jax.Array, lower: bool = False, overwrite_a: bool = False,
@@ -73,6 +79,7 @@ def cho_solve(c_and_lower: tuple[jax.Array, bool], b: jax.Array, overwrite_b: bo
     """Drop-in for `jax.scipy.linalg.cho_solve`: solves `a x = b` for `b: [n]` or `[n, k]`."""
     del overwrite_b, check_finite
     c, lower = c_and_lower
+    c, b = jnp.asarray(c), jnp.asarray(b)
     low = c if lower else c.T
     y = _solve_lower(low, b)
     return _solve_upper(low.T, y)

@@ -102,6 +102,10 @@ RANDOM_POLICY = Policy(_no_carry, _random_apply, "random")  # uniform actions in
 
 EXPERT, ZERO, RANDOM = 0, 1, 2
 
+# XLA compile options for rollouts run once (`rollout(compiler_options=...)`): less compile,
+# slower run.
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+
 
 @functools.cache
 def scripted_policy(env: SkillEnv) -> Policy:
@@ -140,8 +144,9 @@ def _replicated(env: SkillEnv, mesh: jax.sharding.Mesh):
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled(env: SkillEnv, policy: Policy, max_steps: int, record: bool):
-    """One jitted program per (skill, policy, horizon, record).
+def _compiled(env: SkillEnv, policy: Policy, max_steps: int, record: bool,
+              options: tuple = ()):
+    """One jitted program per (skill, policy, horizon, record, XLA compile options).
 
     Each episode runs in a `lax.while_loop` that stops when it is done; under `vmap` the loop
     runs until every episode of the batch is done and freezes the finished ones, so a batch
@@ -189,7 +194,7 @@ def _compiled(env: SkillEnv, policy: Policy, max_steps: int, record: bool):
         return res
 
     batched = jax.vmap(one, in_axes=(None, None, 0, 0, 0))
-    return jax.jit(batched)
+    return jax.jit(batched, compiler_options=dict(options) or None)
 
 
 def lock_dir(cache: str | Path) -> Path:
@@ -330,10 +335,13 @@ def _scene_digest(skill: SkillEnv) -> str:
     return hashlib.sha256(skill.build_xml().encode()).hexdigest()
 
 
-def _exported(fn, skill: SkillEnv, policy: Policy, max_steps: int, record: bool, call: tuple):
+def _exported(fn, skill: SkillEnv, policy: Policy, max_steps: int, record: bool, call: tuple,
+              options: tuple = ()):
     """`fn` as a program loaded from its exported form, stored on first use; None where that
     is off: no compilation cache directory, a policy without `cache_id`, or no `flatbuffers`
     (which `jax.export` serialisation needs). A stored form that does not load is made again.
+    `options` (XLA compile options) apply to the compile of the loaded form, not to what is
+    stored: the stored form is the same for any options.
     """
     cache = jax.config.jax_compilation_cache_dir
     if not cache or policy.cache_id is None:
@@ -355,7 +363,7 @@ def _exported(fn, skill: SkillEnv, policy: Policy, max_steps: int, record: bool,
     key = hashlib.sha256(repr((_code_digest(), skill.skill_id, _scene_digest(skill),
                                policy.cache_id, max_steps, record, structure, spec)).encode()
                          ).hexdigest()[:32]
-    prog = _programs.get(key)
+    prog = _programs.get((key, options))
     if prog is not None:
         return prog
     path = exports_dir(cache) / f"{skill.skill_id}-{key}.jaxexport"
@@ -383,8 +391,8 @@ def _exported(fn, skill: SkillEnv, policy: Policy, max_steps: int, record: bool,
         # Run what a later process will load, so that both compile the same module (and the
         # second finds it in the compilation cache).
         exp = export.deserialize(bytearray(blob))
-    prog = jax.jit(exp.call)
-    _programs[key] = prog
+    prog = jax.jit(exp.call, compiler_options=dict(options) or None)
+    _programs[(key, options)] = prog
     return prog
 
 
@@ -400,6 +408,7 @@ def rollout(
     split: str = "test",
     episodes: Episodes | None = None,
     record: bool = False,
+    compiler_options: dict[str, Any] | None = None,
 ) -> RolloutResult:
     """Run `num_episodes` episodes of `skill` under `policy`, vmapped, for `max_steps` steps.
 
@@ -417,6 +426,11 @@ def rollout(
       episodes: explicit episodes (overrides `key`-based sampling).
       record: also return the trajectory: `obs` and `action`, each `[N, max_steps, ...]`, valid
         for the first `length[i]` steps of episode i (the step that ended it included).
+      compiler_options: XLA compile options of the program (`jax.jit(compiler_options=...)`);
+        a new set of options is a new compile. `FAST_COMPILE` (backend optimisation level 0)
+        halves the backend compile and runs slower (2026-12-18, S11's 16 recorded expert
+        episodes: backend 42 → 21 s, run 1.2 → 5.5 s): for short rollouts run once, as in
+        tests. Results agree with the default level's to rounding, amplified by contacts.
     """
     if episodes is None:
         episodes = sample_episodes(skill, key, num_episodes, split)
@@ -436,10 +450,14 @@ def rollout(
         args = tuple(jax.device_put(a, shard) for a in args)
         model = _replicated(skill, mesh)
         params = jax.device_put(params, rep)
-    fn = _compiled(skill, policy, max_steps, record)
+    options = tuple(sorted((compiler_options or {}).items()))
+    fn = _compiled(skill, policy, max_steps, record, options)
     call = (model, params, context, keys, *args)
     with _first_call_lock(skill.skill_id, fn, call[1:]):
-        exported = _exported(fn, skill, policy, max_steps, record, call)
+        # The stored form is traced from the program without options (jit refuses options
+        # on a nested jit); they apply to the compile of what is loaded.
+        exported = _exported(_compiled(skill, policy, max_steps, record), skill, policy,
+                             max_steps, record, call, options)
         out = fn(*call) if exported is None else exported(*jax.tree.leaves(call))
     out = jax.device_get(out)
     return RolloutResult(

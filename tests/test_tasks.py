@@ -3,12 +3,19 @@
 One recorded expert rollout per skill serves every check (one compile per skill): jit
 reset/step inside the vmapped rollout, observation shapes, no NaN over a full episode,
 determinism for a fixed key, expert success, and the episode bookkeeping.
+
+The skills' compiles are the largest part of the suite's time, so the rollouts are compiled at
+XLA backend optimisation level 0 (`runner.FAST_COMPILE`: S11's first call 48 s instead of 64 s;
+the 16 episodes then run in 5.5 s instead of 1.2 s), except the stream test's two skills: its
+toy run generates their demonstrations with this very program at the default level (same
+batch, horizon and context), which is then compiled once for both.
 """
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_stream import STREAM
 
 import tasks
 from tasks import obs as obs_lib
@@ -24,8 +31,9 @@ def recorded(request):
     key = jax.random.key(7)
     ep = runner.sample_episodes(env, key, N, split="all")
     ctx = {"variation": jnp.asarray(ep.variation), "mode": jnp.zeros(N, jnp.int32)}
+    options = None if request.param in STREAM else runner.FAST_COMPILE
     run = lambda: runner.rollout(runner.scripted_policy(env), env, key, N, episodes=ep,  # noqa: E731
-                                 context=ctx, record=True)
+                                 context=ctx, record=True, compiler_options=options)
     return env, ep, run(), run()
 
 

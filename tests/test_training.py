@@ -245,8 +245,9 @@ def test_primitive_experts_succeed(pid):
     n = 16
     ep = runner.sample_episodes(env, jax.random.key(0), n, split="all")
     ctx = {"variation": jnp.asarray(ep.variation), "mode": jnp.zeros(n, jnp.int32)}
+    # Backend optimisation level 0, as test_tasks.py's skill rollouts (less compile).
     res = runner.rollout(runner.scripted_policy(env), env, jax.random.key(0), n, episodes=ep,
-                         context=ctx, record=True)
+                         context=ctx, record=True, compiler_options=runner.FAST_COMPILE)
     assert not res.nan.any()
     assert res.trajectory["obs"]["objects"].shape[2:] == obs_lib.spec()["objects"]
     assert np.all(res.trajectory["obs"]["mask"][:, 0].sum(-1) == env.num_objects)
