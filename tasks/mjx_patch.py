@@ -26,9 +26,11 @@ def cholesky_lower(a: jax.Array) -> jax.Array:
     """Lower Cholesky factor `L` of a symmetric positive-definite `a: [n, n]` (`a = L Lᵀ`).
 
     A `lax.fori_loop` over the n columns on full-size arrays (column j is `a[:, j] - L L[j]`,
-    kept from row j down; columns ≥ j of `L` are still zero). One loop body, whatever n:
-    written unrolled over the columns, it cost a skill's rollout program 24% more compile and
-    ran 1.15× slower at batch 1024 (`benchmarks/compile_flags.py --cholesky unrolled loop`).
+    kept from row j down; columns ≥ j of `L` are still zero). One loop body, whatever n.
+    Written out over the columns in Python (until 2026-12-18), S11's rollout programs (nv = 22)
+    took 1.24–1.32× this compile time and its expert rollout 1.39× this run time at 256
+    episodes (1.15× at 1024); S6's programs were no different (`reports/compile_cholesky.jsonl`,
+    from `benchmarks/compile_flags.py --flags "" --cholesky unrolled loop`).
     A non-positive pivot is clamped to the smallest normal float rather than producing NaN
     (LAPACK would report failure; MJX's matrices are SPD).
     """

@@ -14,12 +14,21 @@ settings.register_profile(
 settings.load_profile("sc_jax")
 
 
+# Files whose groups take the most worker time (`--durations`, 2026-12-18), in that order: run
+# first, so that the many short tests fill the end and no worker waits on a long group at the end.
+LONGEST_FIRST = ("test_stream", "test_oracle", "test_tasks_api", "test_exported",
+                 "test_pretrain_data", "test_training", "test_policy", "test_skills_group_a",
+                 "test_tasks")
+
+
 def pytest_collection_modifyitems(items):
     """`make test` runs the suite on two pytest-xdist workers (`-n 2 --dist loadgroup`). A test's
     group is its file, so a module-scoped fixture (test_stream.py's toy run) and a file's
     in-process compiles are made on one worker only; a test of a parametrized module-scoped
     fixture is grouped by its parameter too (test_tasks.py: one group per skill, so its 18
-    scripted-rollout compiles, a third of the suite's worker time, spread over both)."""
+    scripted-rollout compiles spread over both). An explicit `xdist_group` mark is kept. The
+    files of `LONGEST_FIRST` are moved to the front, in its order (each file's own order is
+    kept): xdist hands out groups in collection order."""
     for item in items:
         if item.get_closest_marker("xdist_group") is not None:
             continue
@@ -28,6 +37,8 @@ def pytest_collection_modifyitems(items):
         split = sorted(f"{name}={params[name]}" for name in params
                        if name in defs and defs[name][-1].scope == "module")
         item.add_marker(pytest.mark.xdist_group("::".join([item.module.__name__, *split])))
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.module.__name__, len(rank)))
 
 
 @pytest.fixture(scope="session")

@@ -1,5 +1,9 @@
 """`tasks.runner`'s store of exported rollout programs: a later process skips the trace and
-gets the numbers of a process that traced (and of one without the store)."""
+gets the numbers of a process that traced (and of one without the store).
+
+The processes compile at XLA backend optimisation level 0 (`runner.FAST_COMPILE`, less compile
+time): the store keeps the program without options, which apply to the compile of what is
+loaded."""
 
 import json
 import subprocess
@@ -22,7 +26,7 @@ n = 16
 ep = runner.sample_episodes(env, jax.random.key(0), n, split="train")
 ctx = {"variation": jnp.asarray(ep.variation), "mode": jnp.zeros(n, jnp.int32)}
 r = runner.rollout(runner.scripted_policy(env), env, jax.random.key(0), n, 150, episodes=ep,
-                   context=ctx, record=True)
+                   context=ctx, record=True, compiler_options=runner.FAST_COMPILE)
 np.savez(sys.argv[2], success=r.success, length=r.length, action=r.trajectory["action"],
          **{f"obs_{k}": v for k, v in r.trajectory["obs"].items()})
 print(json.dumps({"traces": len(traces), "programs": len(runner._programs)}))

@@ -462,6 +462,7 @@ def test_no_sot_drops_the_penalty(two_stage_data, encoder):
                                rtol=1e-5)
 
 
+@pytest.mark.xdist_group("stream-rollout")  # needs no toy run: free to run beside it
 def test_rollout_actions_equal_the_policy_applied_to_the_recorded_observations():
     """Inside `tasks.runner.rollout` (vmap of a while_loop) the agent acts exactly as the
     policy applied to the same observations outside it — with adapters on, including the

@@ -166,7 +166,8 @@ def test_action_noise_perturbs_the_executed_arm_commands_not_the_labels(env):
 
     def run(ctx):
         return tasks.runner.rollout(still, env, jax.random.key(4), n, steps, episodes=ep,
-                                    context=ctx, record=True)
+                                    context=ctx, record=True,
+                                    compiler_options=tasks.runner.FAST_COMPILE)
 
     clean = run(base)
     zero = run({**base, "action_noise": jnp.zeros(n)})

@@ -235,7 +235,9 @@ def test_checkpoint_errors_are_clear(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("pid", ["P1", "P2", "P3", "P4", "P5", "P6"])
+# One xdist group per primitive (tests/conftest.py): a compile each, spread over the workers.
+@pytest.mark.parametrize("pid", [pytest.param(p, marks=pytest.mark.xdist_group(f"primitive-{p}"))
+                                 for p in ("P1", "P2", "P3", "P4", "P5", "P6")])
 def test_primitive_experts_succeed(pid):
     """Every pretraining primitive: jit reset/step, shapes, no NaN, the expert mostly succeeds."""
     from tasks import primitives as prim
