@@ -335,13 +335,14 @@ def _scene_digest(skill: SkillEnv) -> str:
     return hashlib.sha256(skill.build_xml().encode()).hexdigest()
 
 
-def _exported(fn, skill: SkillEnv, policy: Policy, max_steps: int, record: bool, call: tuple,
+def _exported(skill: SkillEnv, policy: Policy, max_steps: int, record: bool, call: tuple,
               options: tuple = ()):
-    """`fn` as a program loaded from its exported form, stored on first use; None where that
-    is off: no compilation cache directory, a policy without `cache_id`, or no `flatbuffers`
-    (which `jax.export` serialisation needs). A stored form that does not load is made again.
-    `options` (XLA compile options) apply to the compile of the loaded form, not to what is
-    stored: the stored form is the same for any options.
+    """The rollout program of `_compiled(skill, policy, max_steps, record)` loaded from its
+    exported form, stored on first use; None where that is off: no compilation cache
+    directory, a policy without `cache_id`, or no `flatbuffers` (which `jax.export`
+    serialisation needs). A stored form that does not load is made again. `options` (XLA
+    compile options) apply to the compile of the loaded form only: the stored form is traced
+    without them (`jax.jit` refuses options on a nested jit), so it is one for any options.
     """
     cache = jax.config.jax_compilation_cache_dir
     if not cache or policy.cache_id is None:
@@ -379,6 +380,7 @@ def _exported(fn, skill: SkillEnv, policy: Policy, max_steps: int, record: bool,
             except OSError:
                 pass
     if exp is None:
+        fn = _compiled(skill, policy, max_steps, record)
         flat = jax.jit(lambda *xs: fn(*jax.tree.unflatten(tree, xs)))
         blob = export.export(flat)(*[jax.ShapeDtypeStruct(x.shape, x.dtype,
                                                           sharding=getattr(x, "sharding", None))
@@ -454,10 +456,7 @@ def rollout(
     fn = _compiled(skill, policy, max_steps, record, options)
     call = (model, params, context, keys, *args)
     with _first_call_lock(skill.skill_id, fn, call[1:]):
-        # The stored form is traced from the program without options (jit refuses options
-        # on a nested jit); they apply to the compile of what is loaded.
-        exported = _exported(_compiled(skill, policy, max_steps, record), skill, policy,
-                             max_steps, record, call, options)
+        exported = _exported(skill, policy, max_steps, record, call, options)
         out = fn(*call) if exported is None else exported(*jax.tree.leaves(call))
     out = jax.device_get(out)
     return RolloutResult(
