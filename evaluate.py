@@ -43,10 +43,16 @@ EMBED_MODES = ("template", "bare", "bare+embodiment")
 FINAL = "final_eval.json"  # <run>/<method>/: the last final evaluation and what it was of
 
 
-def final_evaluation(run: Path, name: str, method, pc, *, episodes: int, seed: int,
-                     skills: tuple[str, ...], replan_every: int, progress: bool = True,
-                     reuse: bool = False, store: bool = True) -> dict:
-    """`sc_jax.evaluation.evaluate_method` of `method` (loaded from `<run>/<name>/kb`).
+def final_evaluation(run: Path, name: str, method, pc, **kw) -> dict:
+    """`final_record(...)["final"]`: the per-skill results of the final evaluation."""
+    return final_record(run, name, method, pc, **kw)["final"]
+
+
+def final_record(run: Path, name: str, method, pc, *, episodes: int, seed: int,
+                 skills: tuple[str, ...], replan_every: int, progress: bool = True,
+                 reuse: bool = False, store: bool = True) -> dict:
+    """`sc_jax.evaluation.evaluate_method` of `method` (loaded from `<run>/<name>/kb`), as
+    `{"final": per-skill results, "provenance": machine and code commit it ran on}`.
 
     `store` keeps the result in `<run>/<name>/final_eval.json` with what it was computed
     from (knowledge-base version, episodes, seed, skills, chunk execution); `reuse` returns
@@ -66,14 +72,16 @@ def final_evaluation(run: Path, name: str, method, pc, *, episodes: int, seed: i
         except (OSError, ValueError):
             stored = {}
         if stored.get("of") == what:
-            return stored["final"]
+            # (Stored before provenance was recorded: None, not this process's.)
+            return {"final": stored["final"], "provenance": stored.get("provenance")}
     final = evaluation.evaluate_method(method, pc, episodes, seed, skills=skills,
                                        replan_every=replan_every, progress=progress)
+    rec = {"final": final, "provenance": runtime.provenance()}
     if store:
         import train as train_mod
 
-        train_mod.write_json_atomic(path, {"of": what, "final": final})
-    return final
+        train_mod.write_json_atomic(path, {"of": what, **rec})
+    return rec
 
 
 def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = None,
@@ -134,10 +142,11 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
         method = train_mod.make_method(name, cfg, params, pc, encoder)
         method.load(run / name / "kb")
         own = routing is None and embed is None  # the run's own routing: stored per method
-        final = final_evaluation(run, name, method, pc, episodes=episodes, seed=seed,
-                                 skills=tuple(skills or evaluation.SKILL_ORDER),
-                                 replan_every=replan_every, progress=progress,
-                                 reuse=reuse and own, store=own)
+        rec = final_record(run, name, method, pc, episodes=episodes, seed=seed,
+                           skills=tuple(skills or evaluation.SKILL_ORDER),
+                           replan_every=replan_every, progress=progress,
+                           reuse=reuse and own, store=own)
+        final = rec["final"]
         sr_gt = {s["skill"]: s["sr_gt"] for s in stages}
         for ow in evaluation.OPEN_WORLD:
             seen = [s["open_world"][ow] for s in stages if "open_world" in s]
@@ -145,7 +154,7 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
                 sr_gt[ow] = max(seen)
         done = [s["skill"] for s in stages]
         r = {"final": final, "summary": evaluation.summarize(final, sr_gt, done),
-             "stages": stages}
+             "stages": stages, "provenance": rec["provenance"]}
         if name == "skillscrafter":
             w, acc, rows = evaluation.routing_matrix(final, done)
             r["routing"] = {"matrix": w.tolist(), "rows": rows}

@@ -404,7 +404,8 @@ def train(cfg: RunConfig) -> int:
         progress = {"stream_hash": h, "config": config_dict(cfg), "methods": {}}
         write_json_atomic(prog_path, progress)
     log = Log(run / "log.jsonl")
-    log("start", config=config_dict(cfg), resume=cfg.resume, machine=runtime.machine())
+    log("start", config=config_dict(cfg), resume=cfg.resume, machine=runtime.machine(),
+        code=runtime.code_version())
 
     from sc_jax.text import TextEncoder
 

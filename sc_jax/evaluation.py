@@ -124,6 +124,17 @@ def _minutes(seconds: float | None) -> str:
     return "n/a" if seconds is None else f"{seconds / 60:.1f}"
 
 
+def provenance_line(p: dict) -> str:
+    """`runtime.provenance()` in one line of the report."""
+    m, c = p.get("machine") or {}, p.get("code")
+    where = (f"{m.get('cpu', '?')} ({', '.join(m.get('simd', [])) or 'no SIMD flags'}), "
+             f"{m.get('cores', '?')} cores, Python {m.get('python', '?')}, "
+             f"JAX {m.get('jax', '?')}")
+    what = ("code outside a git checkout" if c is None else f"commit {c['commit'][:12]}"
+            + (" with uncommitted changes" if c["dirty"] else ""))
+    return f"final evaluation computed on {where}; {what}"
+
+
 def time_account(r: dict) -> dict | None:
     """Where one method's time went, from its stage records and final evaluation entries:
     seconds of training, of the stage evaluations (SR_gt, open world, success matrix) and of
@@ -202,6 +213,8 @@ def markdown(results: dict[str, dict]) -> str:
         m = r["summary"]
         extra.append(f"mean ASR S1–S16 {_pct(m['asr_mean_stream'])}, "
                      f"mean FR S1–S16 {_pct(m['fr_mean_stream'])}")
+        if r.get("provenance"):
+            extra.append(provenance_line(r["provenance"]))
         lines += [""] + [f"- {e}" for e in extra]
     accounts = {name: time_account(r) for name, r in results.items()}
     if any(accounts.values()):

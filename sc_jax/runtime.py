@@ -101,6 +101,34 @@ def machine(cpuinfo: str | Path = "/proc/cpuinfo") -> dict:
             "python": platform.python_version(), "jax": jax.__version__}
 
 
+def code_version(root: str | Path | None = None) -> dict | None:
+    """The git commit of the code that ran, and whether the work tree had uncommitted changes
+    (None outside a git checkout, or without `git`): results record it beside the machine so
+    that a table can be traced to the code that made it.
+
+    `dirty` counts tracked files only: run outputs (`runs/`, `data/`) are not code.
+    """
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1] if root is None else Path(root)
+
+    def git(*args: str) -> str:
+        return subprocess.run(("git", "-C", str(root), *args), capture_output=True, text=True,
+                              check=True, timeout=30).stdout.strip()
+
+    try:
+        commit = git("rev-parse", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": commit, "dirty": dirty}
+
+
+def provenance() -> dict:
+    """What a result was computed with: the machine (`machine`) and the code (`code_version`)."""
+    return {"machine": machine(), "code": code_version()}
+
+
 def map_count() -> int | None:
     """Memory mappings of this process (None where `/proc` does not exist)."""
     try:

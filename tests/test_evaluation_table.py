@@ -84,3 +84,18 @@ def test_evaluate_cli_choices_match_the_library():
         assert skillscrafter.SkillsCrafterConfig(weights=w).weights == w
     for e in skillscrafter.EMBED_MODES:
         assert skillscrafter.SkillsCrafterConfig(embed=e).embed == e
+
+
+def test_provenance_line_in_the_report():
+    ps = {"S1": {"asr": 0.5, "ci95": (0.43, 0.57), "sr_gt": 0.6, "fr": (0.6 - 0.5) / 0.6}}
+    prov = {"machine": {"cpu": "Test CPU", "simd": ["avx2", "fma"], "cores": 2,
+                        "python": "3.11.9", "jax": "0.0.1"},
+            "code": {"commit": "0123456789abcdef" * 2 + "01234567", "dirty": True}}
+    md = evaluation.markdown({"m": {**_result(ps, 1.0), "provenance": prov}})
+    assert ("- final evaluation computed on Test CPU (avx2, fma), 2 cores, Python 3.11.9, "
+            "JAX 0.0.1; commit 0123456789ab with uncommitted changes\n") in md
+    prov["code"] = None
+    assert "; code outside a git checkout" in evaluation.markdown(
+        {"m": {**_result(ps, 1.0), "provenance": prov}})
+    # Results written before provenance was recorded have no line.
+    assert "computed on" not in evaluation.markdown({"m": _result(ps, 1.0)})

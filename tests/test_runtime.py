@@ -133,3 +133,35 @@ def test_machine_reads_model_and_vector_units(tmp_path):
     gone = runtime.machine(tmp_path / "missing")  # no /proc: the platform's name, no flags
     assert gone["simd"] == [] and isinstance(gone["cpu"], str)
     json.dumps(m)
+
+
+def test_code_version_is_the_checkouts_commit_and_sees_tracked_edits(tmp_path):
+    import shutil
+    import subprocess
+
+    if shutil.which("git") is None:
+        pytest.skip("needs git")
+    repo = tmp_path / "repo"
+    repo.mkdir()
+
+    def git(*args):
+        return subprocess.run(("git", "-C", str(repo), "-c", "user.name=t", "-c",
+                               "user.email=t@t", *args), check=True, capture_output=True,
+                              text=True).stdout.strip()
+
+    git("init", "-q")
+    (repo / "a.py").write_text("x = 1\n")
+    git("add", "a.py")
+    git("commit", "-q", "-m", "one")
+    head = git("rev-parse", "HEAD")
+    assert len(head) == 40
+    assert runtime.code_version(repo) == {"commit": head, "dirty": False}
+    (repo / "run.log").write_text("output\n")  # untracked outputs are not code changes
+    assert runtime.code_version(repo) == {"commit": head, "dirty": False}
+    (repo / "a.py").write_text("x = 2\n")
+    assert runtime.code_version(repo) == {"commit": head, "dirty": True}
+    git("commit", "-q", "-am", "two")
+    assert runtime.code_version(repo)["commit"] not in (head, None)
+    assert runtime.code_version(tmp_path / "not_a_repo") is None
+    p = runtime.provenance()
+    assert p["machine"] == runtime.machine() and set(p) == {"machine", "code"}

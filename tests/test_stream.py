@@ -18,7 +18,7 @@ from test_subspace import _np_weights  # the NumPy Eq. 11 reference
 
 import tasks
 import train as train_mod
-from sc_jax import knowledge, pretrain, training
+from sc_jax import knowledge, pretrain, runtime, training
 from sc_jax import lora as lora_lib
 from sc_jax import policy as policy_lib
 from sc_jax.methods import base
@@ -205,6 +205,10 @@ def test_two_processes_give_the_numbers_of_one(toy):
     for name in cfg.methods:
         stored = json.loads((Path(par.run) / name / "final_eval.json").read_text())
         assert stored["final"] == rb[name]["final"]
+        # With what it was computed on: the report carries the evaluating process's record.
+        assert rb[name]["provenance"] == stored["provenance"]
+        assert stored["provenance"]["machine"] == runtime.machine()
+        assert stored["provenance"]["code"] == runtime.code_version()
 
 
 def test_a_failing_second_process_is_reported_and_keeps_saved_work(toy, monkeypatch, capsys):
