@@ -117,6 +117,10 @@ def code_version(root: str | Path | None = None) -> dict | None:
                               check=True, timeout=30).stdout.strip()
 
     try:
+        # Only the checkout the code is: not a repository that merely contains it (a `.venv`
+        # inside a clone holding a non-editable install).
+        if Path(git("rev-parse", "--show-toplevel")).resolve() != root.resolve():
+            return None
         commit = git("rev-parse", "HEAD")
         dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
     except (OSError, subprocess.SubprocessError):

@@ -3,7 +3,7 @@ gets the numbers of a process that traced (and of one without the store).
 
 The processes compile at XLA backend optimisation level 0 (`runner.FAST_COMPILE`, less compile
 time): the store keeps the program without options, which apply to the compile of what is
-loaded."""
+loaded; an unknown option is refused by XLA on both paths, so options reach the compile."""
 
 import json
 import subprocess
@@ -29,24 +29,37 @@ r = runner.rollout(runner.scripted_policy(env), env, jax.random.key(0), n, 150, 
                    context=ctx, record=True, compiler_options=runner.FAST_COMPILE)
 np.savez(sys.argv[2], success=r.success, length=r.length, action=r.trajectory["action"],
          **{f"obs_{k}": v for k, v in r.trajectory["obs"].items()})
-print(json.dumps({"traces": len(traces), "programs": len(runner._programs)}))
+out = {"traces": len(traces), "programs": len(runner._programs)}
+if len(sys.argv) > 3:  # the options reach XLA's compile: an unknown one is refused by name
+    try:
+        runner.rollout(runner.scripted_policy(env), env, jax.random.key(0), n, 150,
+                       episodes=ep, context=ctx, record=True,
+                       compiler_options={"xla_no_such_option_sc_jax": 1})
+        out["unknown_option"] = "accepted"
+    except Exception as err:
+        out["unknown_option"] = ("refused" if "No such compile option" in str(err)
+                                 else f"{type(err).__name__}: {err}")
+print(json.dumps(out))
 """
 
 
-def _run(cache, out):
-    p = subprocess.run([sys.executable, "-c", _RUN, str(cache), str(out)], capture_output=True,
-                       text=True, check=True)
+def _run(cache, out, *extra):
+    p = subprocess.run([sys.executable, "-c", _RUN, str(cache), str(out), *extra],
+                       capture_output=True, text=True, check=True)
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
 def test_a_later_process_loads_the_exported_rollout_with_the_same_numbers(tmp_path):
     cache = tmp_path / "xla"
-    plain = _run("", tmp_path / "plain.npz")  # no cache directory: no store, traced as ever
+    # "check": then a rollout with an unknown XLA option, which XLA must refuse (options that
+    # never reached the compile would pass silently): traced (plain) and loaded (second).
+    plain = _run("", tmp_path / "plain.npz", "check")  # no cache directory: no store
     first = _run(cache, tmp_path / "first.npz")
-    second = _run(cache, tmp_path / "second.npz")
-    assert plain == {"traces": 1, "programs": 0}
+    second = _run(cache, tmp_path / "second.npz", "check")
+    assert plain == {"traces": 1, "programs": 0, "unknown_option": "refused"}
     assert first == {"traces": 1, "programs": 1}  # traced once, to export it
-    assert second == {"traces": 0, "programs": 1}  # loaded: the rollout was not traced
+    # Loaded: the rollout was not traced.
+    assert second == {"traces": 0, "programs": 1, "unknown_option": "refused"}
     stored = list((tmp_path / "xla.exports").iterdir())
     assert len(stored) == 1 and stored[0].name.startswith("S13-")
     # A torn store entry is exported again, not trusted.

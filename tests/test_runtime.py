@@ -5,6 +5,7 @@ import json
 import mmap
 import os
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -163,5 +164,12 @@ def test_code_version_is_the_checkouts_commit_and_sees_tracked_edits(tmp_path):
     git("commit", "-q", "-am", "two")
     assert runtime.code_version(repo)["commit"] not in (head, None)
     assert runtime.code_version(tmp_path / "not_a_repo") is None
+    (repo / "site").mkdir()  # a folder inside a checkout is not that checkout's code
+    assert runtime.code_version(repo / "site") is None
+    root = Path(runtime.__file__).resolve().parents[1]
+    if (root / ".git").exists():  # this suite run from a clone (as `.ci/run` does)
+        assert runtime.code_version()["commit"] == subprocess.run(
+            ("git", "-C", str(root), "rev-parse", "HEAD"), check=True, capture_output=True,
+            text=True).stdout.strip()
     p = runtime.provenance()
     assert p["machine"] == runtime.machine() and set(p) == {"machine", "code"}
