@@ -43,11 +43,6 @@ EMBED_MODES = ("template", "bare", "bare+embodiment")
 FINAL = "final_eval.json"  # <run>/<method>/: the last final evaluation and what it was of
 
 
-def final_evaluation(run: Path, name: str, method, pc, **kw) -> dict:
-    """`final_record(...)["final"]`: the per-skill results of the final evaluation."""
-    return final_record(run, name, method, pc, **kw)["final"]
-
-
 def final_record(run: Path, name: str, method, pc, *, episodes: int, seed: int,
                  skills: tuple[str, ...], replan_every: int, progress: bool = True,
                  reuse: bool = False, store: bool = True) -> dict:
@@ -94,7 +89,7 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
     `routing` overrides SkillsCrafter's SkSA rule and `embed` its routing embeddings at
     inference (see the module docstring); the report then goes to `<run>/eval_…/` and only
     SkillsCrafter is evaluated. `reuse`: take a method's stored final evaluation of the same
-    knowledge base and settings (`final_evaluation`) instead of evaluating it again.
+    knowledge base and settings (`final_record`) instead of evaluating it again.
     """
     runtime.configure()
     import dataclasses

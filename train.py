@@ -473,10 +473,10 @@ def _final_evaluation(cfg: RunConfig, name: str, params, pc, encoder, run: Path)
 
     method = make_method(name, cfg, params, pc, encoder)
     method.load(run / name / "kb")
-    final = evaluate.final_evaluation(
+    final = evaluate.final_record(
         run, name, method, pc, episodes=cfg.episodes, seed=cfg.seed,
         skills=tuple(cfg.eval_skills or evaluation.SKILL_ORDER),
-        replan_every=cfg.replan_every, progress=cfg.progress, reuse=True)
+        replan_every=cfg.replan_every, progress=cfg.progress, reuse=True)["final"]
     print(f"[{name}] final evaluation: mean success "
           f"{sum(r['success'] for r in final.values()) / len(final):.3f} over {len(final)} "
           "skills", file=sys.stderr, flush=True)

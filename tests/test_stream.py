@@ -201,7 +201,7 @@ def test_two_processes_give_the_numbers_of_one(toy):
             assert {k: v for k, v in r.items() if k not in timing} == \
                 {k: v for k, v in rb[name]["final"][sid].items() if k not in timing}
     # Each method's final evaluation was stored by the process that learned it, and the report
-    # reused it (evaluate.final_evaluation) rather than evaluating again.
+    # reused it (evaluate.final_record) rather than evaluating again.
     for name in cfg.methods:
         stored = json.loads((Path(par.run) / name / "final_eval.json").read_text())
         assert stored["final"] == rb[name]["final"]
