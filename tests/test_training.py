@@ -236,10 +236,13 @@ def test_checkpoint_errors_are_clear(tmp_path):
 
 @pytest.mark.slow
 # One xdist group per primitive (tests/conftest.py): a compile each, spread over the workers.
+# P1 and P4 are checked in test_pretrain_data.py, from the demonstrations it generates anyway
+# (one compile fewer each).
 @pytest.mark.parametrize("pid", [pytest.param(p, marks=pytest.mark.xdist_group(f"primitive-{p}"))
-                                 for p in ("P1", "P2", "P3", "P4", "P5", "P6")])
+                                 for p in ("P2", "P3", "P5", "P6")])
 def test_primitive_experts_succeed(pid):
-    """Every pretraining primitive: jit reset/step, shapes, no NaN, the expert mostly succeeds."""
+    """The other pretraining primitives: jit reset/step, shapes, no NaN, the expert mostly
+    succeeds."""
     from tasks import primitives as prim
     from tasks import runner
 
