@@ -47,9 +47,9 @@ class OracleConfig:
     # Epochs per UR5 skill; None: `epochs`. With fewer UR5 demonstrations, more epochs give
     # those skills as many optimizer steps as the Franka skills get.
     real_epochs: int | None = None
-    lr: float = 1e-3
-    batch_size: int = 32
-    rank: int = 8
+    lr: float = 1e-3  # Adam, at a constant rate
+    batch_size: int = 32  # minibatch rows
+    rank: int = 8  # LoRA rank r (SPEC §2)
     episodes: int = 200  # evaluation episodes per policy
     replan_every: int = 1  # receding horizon (see reports/oracle.md for the measurement)
     split: str = "test"

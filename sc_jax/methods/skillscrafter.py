@@ -66,7 +66,7 @@ class SkillsCrafterConfig:
     # 14.1% vs 22.7% (seed 0) and 11.2% vs 15.8% (seed 1); final ASR 14.1% vs 24.3% and
     # 11.0% vs 15.4%, against the per-skill oracle's 20.1%; routing 100% in all four).
     sot_mode: str = "square"
-    sot_eps: float = 0.01
+    sot_eps: float = 0.01  # ε of B̃ = B / (‖B‖_F + ε) in the SOT penalty (SPEC §2)
     gamma: float = 5.0  # Eq. 11
     r_s: int = 20
     rtol: float = 1e-6

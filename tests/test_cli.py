@@ -1,0 +1,66 @@
+"""The tyro command lines' help: every option documented by its own comment.
+
+tyro takes a field's help from the comment beside or above it, and a field with no comment of
+its own after one documented by a comment block above it gets that block too: `--lr`,
+`--batch-size` and `--rank` of `sc_jax.oracle` once all read "Epochs per UR5 skill …", and
+`--skillscrafter.sot-eps` read the SOT mode's text. No two options may share a help text.
+"""
+
+import re
+
+import pytest
+
+import train as train_mod
+from sc_jax import oracle, pretrain
+
+# An option's first line and its continuation lines, in tyro's box (a terminal) or without it.
+OPTION = re.compile(r"^[│|]?\s+(--[a-z][\w.-]*)")
+MORE = re.compile(r"^[│|]?\s{4,}\S")
+DEFAULT = re.compile(r"\(default:[^)]*\)")
+
+
+def _help_texts(text: str) -> dict[str, str]:
+    """Option → its help text (the default dropped, whitespace collapsed), from `--help`."""
+    out, current = {}, None
+    for line in text.splitlines():
+        m = OPTION.match(line)
+        if m:
+            current = m.group(1)
+            out[current] = line[m.end():]
+        elif current and MORE.match(line):
+            out[current] += " " + line
+        else:
+            current = None
+    clean = lambda s: " ".join(DEFAULT.sub("", s.replace("│", " ")).split())  # noqa: E731
+    return {k: clean(v) for k, v in out.items()}
+
+
+def test_help_parser_reads_options_and_their_text():
+    box = ("╭─ options ─╮\n│ --lr FLOAT   peak lr (default: 0.001) │\n"
+           "│ --rank INT                │\n│       LoRA rank r (default: 8) │\n╰───╯")
+    plain = (" options\n ----\n  -h, --help  show this help\n  --lr FLOAT  peak\n"
+             "              lr (default:\n              0.001)\n  --rank INT\n"
+             "              LoRA rank r (default: 8)\n group text\n")
+    want = {"--lr": "FLOAT peak lr", "--rank": "INT LoRA rank r"}
+    assert _help_texts(box) == want and _help_texts(plain) == want
+
+
+@pytest.mark.parametrize("cli", ["train", "oracle", "pretrain"])
+def test_no_two_options_share_a_help_text(cli, capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "100")
+    main = {"train": lambda: train_mod.main(["demo", "--help"]),
+            "oracle": lambda: oracle.main(["--help"]),
+            "pretrain": lambda: pretrain.main(["--help"])}[cli]
+    with pytest.raises(SystemExit) as exit_:
+        main()
+    assert exit_.value.code == 0
+    texts = _help_texts(capsys.readouterr().out)
+    assert len(texts) > 10, texts  # the parser found the options
+    by_text: dict[str, list[str]] = {}
+    for option, text in texts.items():
+        words = text.split(maxsplit=1)  # the metavar (FLOAT, INT …) is not help
+        body = words[1] if len(words) > 1 and words[0].isupper() else text
+        if len(body) > 15:
+            by_text.setdefault(body, []).append(option)
+    shared = {t[:60]: opts for t, opts in by_text.items() if len(opts) > 1}
+    assert not shared, shared
