@@ -182,6 +182,7 @@ class Oracle:
         seconds = time.time() - t0
         record = {"samples": int(data.count), "seconds": round(seconds, 1),
                   "epoch_seconds": [round(h["seconds"], 1) for h in hist],
+                  "epoch_nll": [round(h["nll"], 4) for h in hist],  # the training curve
                   "final": {k: round(v, 4) for k, v in hist[-1].items() if k != "seconds"}}
         checkpoint.save(path, {"adapters": state.trainable}, kind=KIND,
                         config={**config, "record": record}, overwrite=True)

@@ -111,6 +111,8 @@ def test_oracle_trains_evaluates_on_its_episodes_and_caches(tmp_path, monkeypatc
     assert record == row["config"]["adapter"] and record["samples"] > 0
     assert len(record["epoch_seconds"]) == 3  # S13 is a UR5 skill: `real_epochs`
     assert np.isfinite(record["final"]["nll"])
+    # The training curve: one mean NLL per epoch, the last one the final summary's.
+    assert len(record["epoch_nll"]) == 3 and record["epoch_nll"][-1] == record["final"]["nll"]
     # Training moved B off its zero init (SPEC §2: B starts at 0).
     assert max(float(jnp.max(jnp.abs(a.B))) for a in jax.tree.leaves(
         adapters, is_leaf=lambda x: hasattr(x, "B"))) > 0
