@@ -47,7 +47,7 @@ class OracleConfig:
     # Epochs per UR5 skill; None: `epochs`. With fewer UR5 demonstrations, more epochs give
     # those skills as many optimizer steps as the Franka skills get.
     real_epochs: int | None = None
-    lr: float = 1e-3  # Adam, at a constant rate
+    lr: float = 1e-3  # Adam, constant (a cosine decay did worse: reports/lr_schedule.json)
     batch_size: int = 32  # minibatch rows
     rank: int = 8  # LoRA rank r (SPEC §2)
     episodes: int = 200  # evaluation episodes per policy

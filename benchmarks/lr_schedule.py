@@ -1,0 +1,131 @@
+"""Does a decaying learning rate raise the per-skill oracle? Constant Adam vs cosine decay.
+
+    python benchmarks/lr_schedule.py --skills S1 S3 S4 S5 S12 S13 --seeds 0 1
+
+The LoRA of `sc_jax.oracle` (a fresh rank-8 adapter on the frozen base, the `demo` preset's data
+size and optimisation: 100 Franka / 50 UR5 demonstrations, 10 epochs, batch 32, peak lr 1e-3),
+trained per skill and seed with each schedule — `constant` (Adam at the peak lr throughout,
+what every method uses today) is the baseline measured in the same run; `cosine` decays the
+lr from the peak to 0 over the run's optimiser steps (`optax.cosine_decay_schedule`) — from
+the same init and minibatch order, then evaluated closed loop over `--episodes` held-out-phrasing
+episodes (the oracle's episodes of that seed). The base and the demonstrations are the `demo`
+preset's (made here with `train.ensure_base` / `train.ensure_demos` when missing). Prints one
+JSON line per (skill, schedule, seed), then a summary JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+SCHEDULES = ("constant", "cosine")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--skills", nargs="+", default=["S1", "S3", "S4", "S5", "S12", "S13"])
+    ap.add_argument("--schedules", nargs="+", default=list(SCHEDULES), choices=SCHEDULES)
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--out", default=None, help="also write the summary JSON here")
+    args = ap.parse_args()
+    if "constant" not in args.schedules:
+        ap.error("--schedules must include constant (the baseline)")
+
+    from sc_jax import runtime
+
+    runtime.configure()
+    import dataclasses
+    import math
+
+    import jax
+    import numpy as np
+    import optax
+
+    import tasks
+    import train
+    from sc_jax import policy as policy_lib
+    from sc_jax import training
+    from sc_jax.oracle import Oracle, OracleConfig, episode_key, train_episodes
+    from tasks import dataset, runner
+
+    cfg = dataclasses.replace(train.presets()["demo"][1], stream=tuple(args.skills),
+                              progress=False)
+    log = train.Log(Path("/dev/null"))
+    train.ensure_base(cfg, log)
+    train.ensure_demos(cfg, log)
+    runtime.release_compiled()
+    t = cfg.train
+    ocfg = OracleConfig(base=cfg.pretrain.out, demos=cfg.data.root,
+                        train_episodes=cfg.data.sim_episodes,
+                        real_train_episodes=cfg.data.real_episodes, epochs=t.epochs, lr=t.lr,
+                        batch_size=t.batch_size, progress=False)
+    o = Oracle(ocfg)
+
+    def learning_rate(name: str, steps: int):
+        if name == "constant":
+            return t.lr
+        return optax.cosine_decay_schedule(t.lr, steps)
+
+    rows = []
+    for skill in args.skills:
+        env = tasks.make(skill)
+        demos = dataset.load(cfg.data.root, skill)
+        host = training.host_samples(
+            [dataset.first_episodes(demos, train_episodes(ocfg, skill))], o.encoder,
+            o.policy.chunk)
+        data = training.to_device(host)
+        steps = t.epochs * math.ceil(int(data.count) / t.batch_size)
+        for seed in args.seeds:
+            key = jax.random.fold_in(jax.random.key(seed), int(skill[1:]))  # as the oracle
+            k_init, k_fit = jax.random.split(key)
+            ek = episode_key(seed, skill)
+            eps = runner.sample_episodes(env, ek, args.episodes, "test")
+            for name in args.schedules:
+                t0 = time.time()
+                opt = optax.adam(learning_rate(name, steps))
+                epoch = training.make_train_epoch(o.loss, opt, t.batch_size,
+                                                  mesh=training.host_mesh())
+                state = training.init_state(policy_lib.init_adapters(k_init, o.policy,
+                                                                     ocfg.rank), opt)
+                state, hist = training.fit(epoch, state, o.params, data, k_fit, t.epochs,
+                                           progress=False)
+                t_train = time.time() - t0
+                res = o.rollout(env, ek, eps, state.trainable)
+                row = {"skill": skill, "schedule": name, "seed": seed,
+                       "success": float(np.mean(res.success)),
+                       "final_train_nll": round(hist[-1]["nll"], 4),
+                       "samples": int(data.count), "steps": steps,
+                       "train_s": round(t_train, 1), "total_s": round(time.time() - t0, 1)}
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+        runtime.relieve_map_pressure(where=f"after {skill}")
+
+    def mean(skill, name):
+        return float(np.mean([r["success"] for r in rows
+                              if r["skill"] == skill and r["schedule"] == name]))
+
+    per = {s: {n: mean(s, n) for n in args.schedules} for s in args.skills}
+    means = {n: float(np.mean([per[s][n] for s in args.skills])) for n in args.schedules}
+    nll = {n: float(np.mean([r["final_train_nll"] for r in rows if r["schedule"] == n]))
+           for n in args.schedules}
+    summary = {"skills": args.skills, "seeds": args.seeds, "episodes": args.episodes,
+               "lr": t.lr, "epochs": t.epochs, "batch_size": t.batch_size,
+               "success_mean": means,
+               "ratio_to_constant": {n: (v / means["constant"] if means["constant"] else None)
+                                     for n, v in means.items()},
+               "final_train_nll_mean": nll, "per_skill": per,
+               "machine": runtime.machine(), "code": runtime.code_version()}
+    print(json.dumps(summary))
+    if args.out:
+        Path(args.out).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
