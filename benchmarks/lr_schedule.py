@@ -44,14 +44,11 @@ def main() -> None:
     import dataclasses
     import math
 
-    import jax
     import numpy as np
     import optax
 
     import tasks
     import train
-    from sc_jax import policy as policy_lib
-    from sc_jax import training
     from sc_jax.oracle import Oracle, OracleConfig, episode_key, train_episodes
     from tasks import dataset, runner
 
@@ -68,41 +65,33 @@ def main() -> None:
                         batch_size=t.batch_size, progress=False)
     o = Oracle(ocfg)
 
-    def learning_rate(name: str, steps: int):
-        if name == "constant":
-            return t.lr
-        return optax.cosine_decay_schedule(t.lr, steps)
+    def optimizer(name: str, steps: int):
+        """None: the oracle's own constant-rate Adam (its compiled epoch)."""
+        return None if name == "constant" else optax.adam(optax.cosine_decay_schedule(t.lr, steps))
 
     rows = []
     for skill in args.skills:
         env = tasks.make(skill)
         demos = dataset.load(cfg.data.root, skill)
-        host = training.host_samples(
-            [dataset.first_episodes(demos, train_episodes(ocfg, skill))], o.encoder,
-            o.policy.chunk)
-        data = training.to_device(host)
-        steps = t.epochs * math.ceil(int(data.count) / t.batch_size)
+        # One sample per demonstration step of the episodes the oracle trains on.
+        samples = dataset.first_episodes(
+            demos, min(train_episodes(ocfg, skill), demos.num_episodes)).num_steps
+        steps = t.epochs * math.ceil(samples / t.batch_size)
         for seed in args.seeds:
-            key = jax.random.fold_in(jax.random.key(seed), int(skill[1:]))  # as the oracle
-            k_init, k_fit = jax.random.split(key)
             ek = episode_key(seed, skill)
             eps = runner.sample_episodes(env, ek, args.episodes, "test")
             for name in args.schedules:
                 t0 = time.time()
-                opt = optax.adam(learning_rate(name, steps))
-                epoch = training.make_train_epoch(o.loss, opt, t.batch_size,
-                                                  mesh=training.host_mesh())
-                state = training.init_state(policy_lib.init_adapters(k_init, o.policy,
-                                                                     ocfg.rank), opt)
-                state, hist = training.fit(epoch, state, o.params, data, k_fit, t.epochs,
-                                           progress=False)
-                t_train = time.time() - t0
-                res = o.rollout(env, ek, eps, state.trainable)
+                # `Oracle.train_adapter`: the oracle's data, init and minibatch order (not cached).
+                adapters, record = o.train_adapter(demos, seed, optimizer(name, steps))
+                if record["samples"] != samples:
+                    raise RuntimeError(f"{skill}: {record['samples']} samples, expected {samples}")
+                res = o.rollout(env, ek, eps, adapters)
                 row = {"skill": skill, "schedule": name, "seed": seed,
                        "success": float(np.mean(res.success)),
-                       "final_train_nll": round(hist[-1]["nll"], 4),
-                       "samples": int(data.count), "steps": steps,
-                       "train_s": round(t_train, 1), "total_s": round(time.time() - t0, 1)}
+                       "final_train_nll": record["final"]["nll"],
+                       "samples": samples, "steps": steps,
+                       "train_s": record["seconds"], "total_s": round(time.time() - t0, 1)}
                 rows.append(row)
                 print(json.dumps(row), flush=True)
         runtime.relieve_map_pressure(where=f"after {skill}")

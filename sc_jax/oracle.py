@@ -145,10 +145,7 @@ class Oracle:
 
     def adapter(self, skill: str, seed: int) -> tuple[object, dict]:
         """The skill's trained adapters (cached) and their training record."""
-        import jax
-
-        from sc_jax import checkpoint, training
-        from sc_jax import policy as policy_lib
+        from sc_jax import checkpoint
         from tasks import dataset
 
         c = self.cfg
@@ -167,16 +164,38 @@ class Oracle:
                 items, meta = checkpoint.restore(path, kind=KIND,
                                                  templates={"adapters": self.template})
                 return items["adapters"], meta["config"]["record"]
+        adapters, record = self.train_adapter(demos, seed)
+        checkpoint.save(path, {"adapters": adapters}, kind=KIND,
+                        config={**config, "record": record}, overwrite=True)
+        return adapters, record
+
+    def train_adapter(self, demos, seed: int, optimizer=None) -> tuple[object, dict]:
+        """A fresh rank-`cfg.rank` LoRA trained on the first `train_episodes` of `demos` (not
+        cached): its adapters and training record. The seed draws the init and the minibatch
+        order. `optimizer`: an optax transformation in place of the configured constant-rate
+        Adam (e.g. `benchmarks/lr_schedule.py`'s schedules; its epoch is compiled anew)."""
+        import jax
+
+        from sc_jax import policy as policy_lib
+        from sc_jax import training
+        from tasks import dataset
+
+        c, skill = self.cfg, demos.skill_id
         t0 = time.time()
-        n = config["data"]["episodes"]
+        n = min(train_episodes(c, skill), demos.num_episodes)
         host = training.host_samples([dataset.first_episodes(demos, n)],
                                      self.encoder, self.policy.chunk)
         data = training.to_device(host)
         key = jax.random.fold_in(jax.random.key(seed), int(skill[1:]))
         k_init, k_fit = jax.random.split(key)
         adapters = policy_lib.init_adapters(k_init, self.policy, c.rank)
-        state = training.init_state(adapters, self.opt)
-        state, hist = training.fit(self.epoch, state, self.params, data, k_fit,
+        opt, epoch = self.opt, self.epoch
+        if optimizer is not None:
+            opt = optimizer
+            epoch = training.make_train_epoch(self.loss, opt, c.batch_size,
+                                              mesh=training.host_mesh())
+        state = training.init_state(adapters, opt)
+        state, hist = training.fit(epoch, state, self.params, data, k_fit,
                                    train_epochs(c, skill),
                                    progress=c.progress, desc=f"{skill} LoRA")
         seconds = time.time() - t0
@@ -184,8 +203,6 @@ class Oracle:
                   "epoch_seconds": [round(h["seconds"], 1) for h in hist],
                   "epoch_nll": [round(h["nll"], 4) for h in hist],  # the training curve
                   "final": {k: round(v, 4) for k, v in hist[-1].items() if k != "seconds"}}
-        checkpoint.save(path, {"adapters": state.trainable}, kind=KIND,
-                        config={**config, "record": record}, overwrite=True)
         return state.trainable, record
 
     # ----- evaluation ---------------------------------------------------------------------
