@@ -169,25 +169,34 @@ class Oracle:
                         config={**config, "record": record}, overwrite=True)
         return adapters, record
 
+    def training_set(self, demos, seed: int):
+        """`(samples, k_init, k_fit)`: the first `train_episodes` of `demos` on device, and the
+        keys of the LoRA's init and of its minibatch order for `seed` (what `train_adapter`
+        trains on; `benchmarks/` train other variants on exactly the same)."""
+        import jax
+
+        from sc_jax import training
+        from tasks import dataset
+
+        n = min(train_episodes(self.cfg, demos.skill_id), demos.num_episodes)
+        host = training.host_samples([dataset.first_episodes(demos, n)],
+                                     self.encoder, self.policy.chunk)
+        key = jax.random.fold_in(jax.random.key(seed), int(demos.skill_id[1:]))
+        k_init, k_fit = jax.random.split(key)
+        return training.to_device(host), k_init, k_fit
+
     def train_adapter(self, demos, seed: int, optimizer=None) -> tuple[object, dict]:
         """A fresh rank-`cfg.rank` LoRA trained on the first `train_episodes` of `demos` (not
         cached): its adapters and training record. The seed draws the init and the minibatch
         order. `optimizer`: an optax transformation in place of the configured constant-rate
         Adam (e.g. `benchmarks/lr_schedule.py`'s schedules; its epoch is compiled anew)."""
-        import jax
 
         from sc_jax import policy as policy_lib
         from sc_jax import training
-        from tasks import dataset
 
         c, skill = self.cfg, demos.skill_id
         t0 = time.time()
-        n = min(train_episodes(c, skill), demos.num_episodes)
-        host = training.host_samples([dataset.first_episodes(demos, n)],
-                                     self.encoder, self.policy.chunk)
-        data = training.to_device(host)
-        key = jax.random.fold_in(jax.random.key(seed), int(skill[1:]))
-        k_init, k_fit = jax.random.split(key)
+        data, k_init, k_fit = self.training_set(demos, seed)
         adapters = policy_lib.init_adapters(k_init, self.policy, c.rank)
         opt, epoch = self.opt, self.epoch
         if optimizer is not None:
@@ -217,18 +226,21 @@ class Oracle:
 
         return agent.instruction_context(self.encoder, env.embodiment.name)(episodes)
 
-    def rollout(self, env, key, episodes, adapters, context=None):
+    def rollout(self, env, key, episodes, adapters, context=None, *, base=None, policy=None):
         """The base with `adapters` acting in `episodes` of `env` (closed loop, instruction from
         each episode's phrasing): `tasks.runner.RolloutResult`. `context`: `self.context(env,
-        episodes)`, if the caller already has it."""
+        episodes)`, if the caller already has it. `base` / `policy`: other base parameters /
+        architecture than the oracle's (e.g. a fine-tuned base, or another LoRA rank)."""
         from sc_jax import agent
         from tasks import runner
 
         if context is None:
             context = self.context(env, episodes)
-        return runner.rollout(agent.make_agent(self.policy, self.cfg.replan_every), env, key,
+        base = self.params if base is None else base
+        policy = self.policy if policy is None else policy
+        return runner.rollout(agent.make_agent(policy, self.cfg.replan_every), env, key,
                               len(episodes.variation), episodes=episodes,
-                              params=agent.agent_params(self.params, adapters), context=context)
+                              params=agent.agent_params(base, adapters), context=context)
 
     def evaluate(self, skill: str, seed: int) -> dict:
         """Expert, base and oracle success on the same episodes (cached in eval.json)."""

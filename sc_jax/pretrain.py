@@ -129,20 +129,7 @@ def split_episodes(demos, fraction: float, seed: int):
     e = demos.num_episodes
     val = np.zeros(e, bool)
     val[rng.permutation(e)[: int(round(fraction * e))]] = True
-
-    def subset(keep):
-        rows = np.concatenate([np.arange(s, s + n) for s, n in
-                               zip(demos.episode_start[keep], demos.episode_length[keep],
-                                   strict=True)])
-        lengths = demos.episode_length[keep]
-        start = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
-        return dataset.Demos(
-            skill_id=demos.skill_id, meta=demos.meta, proprio=demos.proprio[rows],
-            objects=demos.objects[rows], mask=demos.mask[rows], action=demos.action[rows],
-            episode_start=start, episode_length=lengths, variation=demos.variation[keep],
-            instruction=[i for i, k in zip(demos.instruction, keep, strict=True) if k])
-
-    return subset(~val), subset(val)
+    return dataset.select_episodes(demos, ~val), dataset.select_episodes(demos, val)
 
 
 def pretrain(cfg: PretrainConfig, workers: int = 2) -> dict:

@@ -98,6 +98,23 @@ def first_episodes(demos: Demos, n: int) -> Demos:
         variation=demos.variation[:n], instruction=demos.instruction[:n])
 
 
+def select_episodes(demos: Demos, keep: np.ndarray) -> Demos:
+    """The episodes of `demos` where `keep` (`[E]` bool), in order, as a new `Demos`."""
+    keep = np.asarray(keep, bool)
+    if keep.shape != (demos.num_episodes,):
+        raise ValueError(f"keep has shape {keep.shape}, expected ({demos.num_episodes},)")
+    lengths = demos.episode_length[keep]
+    rows = np.concatenate([np.arange(s, s + n) for s, n in
+                           zip(demos.episode_start[keep], lengths, strict=True)] or
+                          [np.zeros(0, np.int64)])
+    start = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)[: len(lengths)]
+    return dataclasses.replace(
+        demos, proprio=demos.proprio[rows], objects=demos.objects[rows],
+        mask=demos.mask[rows], action=demos.action[rows], episode_start=start,
+        episode_length=lengths, variation=demos.variation[keep],
+        instruction=[i for i, k in zip(demos.instruction, keep, strict=True) if k])
+
+
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

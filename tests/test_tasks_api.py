@@ -114,7 +114,7 @@ def test_dataset_errors(tmp_path):
         dataset.load(tmp_path, "S5")
 
 
-def test_first_episodes_slices_whole_episodes(tmp_path):
+def test_first_and_selected_episodes_slice_whole_episodes(tmp_path):
     lens = np.array([3, 1, 2])  # rows 0-2, 3, 4-5
     rows = int(lens.sum())
     arrays = {"proprio": np.arange(rows * obs_lib.PROPRIO_DIM, dtype=float).reshape(rows, -1),
@@ -130,6 +130,18 @@ def test_first_episodes_slices_whole_episodes(tmp_path):
     np.testing.assert_array_equal(two.variation, [2, 0])
     assert two.instruction == ["a", "b"]
     assert dataset.first_episodes(d, 3) is d and dataset.first_episodes(d, 10) is d
+    # Episodes 0 and 2 (rows 0-2 and 4-5), re-indexed from row 0.
+    odd = dataset.select_episodes(d, np.array([True, False, True]))
+    np.testing.assert_array_equal(odd.action, arrays["action"][[0, 1, 2, 4, 5]])
+    np.testing.assert_array_equal(odd.proprio, arrays["proprio"][[0, 1, 2, 4, 5]])
+    np.testing.assert_array_equal(odd.episode_start, [0, 3])
+    np.testing.assert_array_equal(odd.episode_length, [3, 2])
+    np.testing.assert_array_equal(odd.variation, [2, 1])
+    assert odd.instruction == ["a", "c"]
+    none = dataset.select_episodes(d, np.zeros(3, bool))
+    assert none.num_episodes == 0 and none.num_steps == 0
+    with pytest.raises(ValueError, match="shape"):
+        dataset.select_episodes(d, np.ones(2, bool))
 
 
 def test_sample_episodes_balanced_and_deterministic(env):
