@@ -47,7 +47,7 @@ def main() -> None:
 
     import tasks
     import train
-    from sc_jax.oracle import Oracle, OracleConfig, episode_key
+    from sc_jax.oracle import Oracle, config_for, episode_key
     from tasks import dataset, generate, runner
 
     demo = train.presets()["demo"][1]  # its data size and optimisation
@@ -73,13 +73,9 @@ def main() -> None:
         env = tasks.make(skill)
         for sig in args.sigmas:
             for seed in args.seeds:
-                cfg = OracleConfig(base=args.base, demos=f"{args.data}dart{sig}",
-                                   out=f"{args.out}{sig}",
-                                   train_episodes=demo.data.sim_episodes,
-                                   real_train_episodes=demo.data.real_episodes,
-                                   epochs=demo.train.epochs, lr=demo.train.lr,
-                                   batch_size=demo.train.batch_size, seeds=(seed,),
-                                   progress=False)
+                cfg = config_for(demo.data, demo.train, base=args.base,
+                                 demos=f"{args.data}dart{sig}", out=f"{args.out}{sig}",
+                                 seeds=(seed,), progress=False)
                 o = Oracle(cfg)
                 t0 = time.time()
                 adapters, record = o.adapter(skill, seed)

@@ -47,11 +47,9 @@ def main(argv: list[str] | None = None) -> int:
         tasks.info(s)  # an unknown skill fails before any work
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = oracle_lib.OracleConfig(
-            base=args.base, demos=args.demos, out=tmp, report=str(Path(tmp) / "r.md"),
-            train_episodes=data.sim_episodes, real_train_episodes=data.real_episodes,
-            epochs=opt.epochs, lr=opt.lr, batch_size=opt.batch_size, retrain=True,
-            progress=False)
+        cfg = oracle_lib.config_for(data, opt, base=args.base, demos=args.demos, out=tmp,
+                                    report=str(Path(tmp) / "r.md"), retrain=True,
+                                    progress=False)
         orc = oracle_lib.Oracle(cfg)
         for s in args.skills:
             t0 = time.perf_counter()

@@ -49,7 +49,7 @@ def main() -> None:
 
     import tasks
     import train
-    from sc_jax.oracle import Oracle, OracleConfig, episode_key, train_episodes
+    from sc_jax.oracle import Oracle, config_for, episode_key, train_episodes
     from tasks import dataset, runner
 
     cfg = dataclasses.replace(train.presets()["demo"][1], stream=tuple(args.skills),
@@ -59,10 +59,7 @@ def main() -> None:
     train.ensure_demos(cfg, log)
     runtime.release_compiled()
     t = cfg.train
-    ocfg = OracleConfig(base=cfg.pretrain.out, demos=cfg.data.root,
-                        train_episodes=cfg.data.sim_episodes,
-                        real_train_episodes=cfg.data.real_episodes, epochs=t.epochs, lr=t.lr,
-                        batch_size=t.batch_size, progress=False)
+    ocfg = config_for(cfg.data, t, base=cfg.pretrain.out, progress=False)
     o = Oracle(ocfg)
 
     def optimizer(name: str, steps: int):

@@ -71,7 +71,7 @@ def main() -> None:
     import train
     from sc_jax import policy as policy_lib
     from sc_jax import training
-    from sc_jax.oracle import Oracle, OracleConfig, episode_key, train_episodes, train_epochs
+    from sc_jax.oracle import Oracle, config_for, episode_key, train_episodes, train_epochs
     from tasks import dataset, runner
 
     cfg = dataclasses.replace(train.presets()["demo"][1], stream=tuple(args.skills),
@@ -79,10 +79,7 @@ def main() -> None:
     train.ensure_base(cfg, train.Log(Path("/dev/null")))
     runtime.release_compiled()
     t = cfg.train
-    ocfg = OracleConfig(base=cfg.pretrain.out, demos=args.demos,
-                        train_episodes=cfg.data.sim_episodes,
-                        real_train_episodes=cfg.data.real_episodes, epochs=t.epochs, lr=t.lr,
-                        batch_size=t.batch_size, progress=False)
+    ocfg = config_for(cfg.data, t, base=cfg.pretrain.out, demos=args.demos, progress=False)
     o = Oracle(ocfg)
     mesh = training.host_mesh()
 

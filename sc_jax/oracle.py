@@ -60,6 +60,15 @@ class OracleConfig:
     progress: bool = True
 
 
+def config_for(data, train, **overrides) -> OracleConfig:
+    """The oracle at a stream run's data size and optimisation: `data` a `train.DataConfig`
+    (demonstration root, Franka / UR5 episodes), `train` a `training.TrainConfig` (epochs, lr,
+    batch size); `overrides`: any other `OracleConfig` field (or these, e.g. `demos`)."""
+    return OracleConfig(**{"demos": data.root, "train_episodes": data.sim_episodes,
+                           "real_train_episodes": data.real_episodes, "epochs": train.epochs,
+                           "lr": train.lr, "batch_size": train.batch_size, **overrides})
+
+
 def _fingerprint(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 

@@ -84,6 +84,20 @@ def test_ur5_skills_take_their_own_data_size():
     assert oracle.train_epochs(oracle.OracleConfig(epochs=8), "S13") == 8
 
 
+def test_config_for_takes_the_run_data_size_and_optimisation():
+    import train
+    from sc_jax.training import TrainConfig
+
+    data = train.DataConfig(root="d/x", sim_episodes=70, real_episodes=30)
+    opt = TrainConfig(lr=3e-4, epochs=5, batch_size=16)
+    cfg = oracle.config_for(data, opt, base="b", progress=False)
+    assert (cfg.demos, cfg.train_episodes, cfg.real_train_episodes) == ("d/x", 70, 30)
+    assert (cfg.epochs, cfg.lr, cfg.batch_size) == (5, 3e-4, 16)
+    assert (cfg.base, cfg.progress, cfg.rank) == ("b", False, oracle.OracleConfig().rank)
+    assert oracle.config_for(data, opt, demos="other").demos == "other"  # an override wins
+    assert [oracle.train_episodes(cfg, s) for s in ("S1", "S13")] == [70, 30]
+
+
 def test_oracle_trains_evaluates_on_its_episodes_and_caches(tmp_path, monkeypatch, tiny_base):
     """End to end on a tiny random base: train S13's LoRA, evaluate expert / base / oracle, and
     check the rows against rollouts made here from the library's parts (the episodes of
