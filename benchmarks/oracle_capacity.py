@@ -133,6 +133,7 @@ def main() -> None:
             train_set, k_init, k_fit = o.training_set(demos, seed)
             for v in args.variants:
                 t0 = time.time()
+                frozen = None if v == "full" else o.params  # what the loss does not train
                 if v == "lora8":
                     trainable, record = o.train_adapter(demos, seed)
                     final_nll = record["final"]["nll"]
@@ -140,12 +141,10 @@ def main() -> None:
                     trainable = (jax.tree.map(jnp.copy, o.params) if v == "full" else
                                  policy_lib.init_adapters(k_init, wide, 32))
                     state = training.init_state(trainable, optax.adam(t.lr))
-                    frozen = None if v == "full" else o.params
                     state, hist = training.fit(epochs[v], state, frozen, train_set, k_fit,
                                                train_epochs(ocfg, skill), progress=False)
                     trainable, final_nll = state.trainable, hist[-1]["nll"]
                 train_s = time.time() - t0
-                frozen = None if v == "full" else o.params
                 sets = {"train": train_set, "held_out": held_set}
                 probed = {name: {k: float(x) for k, x in probes[v](
                     trainable, frozen, data, jax.random.key(0)).items()}
