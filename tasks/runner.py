@@ -85,6 +85,34 @@ def expert_policy(env: SkillEnv) -> Policy:
     return Policy(init, apply, f"expert/{env.skill_id}")
 
 
+@functools.cache
+def relabelled(learner: Policy, labeller: Policy) -> Policy:
+    """DAgger's data collection (Ross et al. 2011): `learner` acts, `labeller` labels.
+
+    Every step both see the same state: the learner's action is executed, the labeller's is
+    what a recorded rollout stores as `action` (so the trajectory holds the states the learner
+    visits, labelled with what the labeller would do there). The labeller keeps its own carry,
+    advanced on those states (a scripted expert's phase machine follows the learner's progress
+    through its waypoints, and moves on after a phase's timeout as it does when it acts itself).
+    `params` are the learner's; `context` must hold what both read (for the agent and an
+    expert: `instruction` and `variation`). Cached: the same pair gives the same object (one
+    compile per skill).
+    """
+    def init(params, context, state):
+        return (learner.init(params, context, state), labeller.init(None, context, state))
+
+    def apply(params, context, carry, state, key):
+        k_learn, k_label = jax.random.split(key)
+        action, c_learn = learner.apply(params, context, carry[0], state, k_learn)
+        label, c_label = labeller.apply(None, context, carry[1], state, k_label)
+        return (action, label), (c_learn, c_label)
+
+    cache_id = None
+    if learner.cache_id is not None and labeller.cache_id is not None:
+        cache_id = f"relabelled/{learner.cache_id}/{labeller.cache_id}"
+    return Policy(init, apply, cache_id)
+
+
 def _no_carry(params, context, state):
     return ()
 
@@ -176,9 +204,12 @@ def _compiled(env: SkillEnv, policy: Policy, max_steps: int, record: bool,
             state, carry, t, k, buf = c
             k, k_act = jax.random.split(k)
             action, carry = policy.apply(params, context, carry, state, k_act)
+            label = action
+            if isinstance(action, tuple):  # (executed, recorded): see `relabelled`
+                action, label = action
             if record:
                 buf = {"obs": jax.tree.map(lambda b, x: b.at[t].set(x), buf["obs"], state.obs),
-                       "action": buf["action"].at[t].set(action)}
+                       "action": buf["action"].at[t].set(label)}
             executed = action
             if noise is not None:
                 eps = noise * jax.random.normal(jax.random.fold_in(k_act, 1), action.shape)
@@ -427,7 +458,9 @@ def rollout(
       split: instruction phrasings to sample (`test` = held out, `train`, `all`).
       episodes: explicit episodes (overrides `key`-based sampling).
       record: also return the trajectory: `obs` and `action`, each `[N, max_steps, ...]`, valid
-        for the first `length[i]` steps of episode i (the step that ended it included).
+        for the first `length[i]` steps of episode i (the step that ended it included). A
+        policy whose `apply` returns `((executed, recorded), carry)` (`relabelled`) executes
+        the first and records the second.
       compiler_options: XLA compile options of the program (`jax.jit(compiler_options=...)`);
         a new set of options is a new compile. `FAST_COMPILE` (backend optimisation level 0)
         halves the backend compile and runs slower (2026-12-18, S11's 16 recorded expert

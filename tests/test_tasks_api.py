@@ -196,3 +196,38 @@ def test_action_noise_perturbs_the_executed_arm_commands_not_the_labels(env):
     finger = slice(5, None)  # after TCP (3) and yaw (sin, cos): the finger state
     np.testing.assert_allclose(noisy.trajectory["obs"]["proprio"][:, -1, finger],
                                clean.trajectory["obs"]["proprio"][:, -1, finger], atol=2e-3)
+
+
+def test_relabelled_executes_the_learner_and_records_the_labeller(env):
+    """DAgger collection (`tasks.runner.relabelled`): the states are those the learner (here:
+    holding still) visits — the same as its own rollout's — and the recorded actions are the
+    expert's on them: at the first step, where both rollouts share the reset state, exactly
+    the expert's own first command; and not the learner's command."""
+    from tasks import runner
+
+    n, steps = 8, 12
+    ep = runner.sample_episodes(env, jax.random.key(6), n)
+
+    def run(policy, mode):
+        ctx = {"variation": jnp.asarray(ep.variation), "mode": jnp.full((n,), mode, jnp.int32)}
+        return runner.rollout(policy, env, jax.random.key(6), n, steps, episodes=ep,
+                              context=ctx, record=True, compiler_options=runner.FAST_COMPILE)
+
+    scripted = runner.scripted_policy(env)
+    dagger = run(runner.relabelled(runner.ZERO_POLICY, scripted), runner.EXPERT)
+    still = run(scripted, runner.ZERO)
+    expert = run(scripted, runner.EXPERT)
+    assert runner.relabelled(runner.ZERO_POLICY, scripted) is runner.relabelled(
+        runner.ZERO_POLICY, scripted)  # one object: one compiled program per skill
+    for k in still.trajectory["obs"]:
+        np.testing.assert_allclose(dagger.trajectory["obs"][k], still.trajectory["obs"][k],
+                                   atol=1e-5, err_msg=k)
+    labels = dagger.trajectory["action"][:, :steps]
+    np.testing.assert_allclose(labels[:, 0], expert.trajectory["action"][:, 0], atol=1e-6)
+    zero = np.broadcast_to([0.0, 0.0, 0.0, 0.0, -1.0], labels.shape)
+    np.testing.assert_array_equal(still.trajectory["action"][:, :steps], zero)
+    arm_speed = np.abs(labels[..., :3]).max(axis=-1)
+    assert np.all(arm_speed > 0.05), arm_speed  # the expert asks to move where the learner won't
+    # where the expert does move the arm, the states part from the learner's at once
+    assert not np.allclose(expert.trajectory["obs"]["proprio"][:, 1:steps, :3],
+                           still.trajectory["obs"]["proprio"][:, 1:steps, :3], atol=1e-4)
