@@ -1,0 +1,90 @@
+"""How much of the per-skill oracle's gap is the held-out phrasing of the instruction?
+
+    python benchmarks/phrasing_gap.py --skills S2 S3 S8 S13 --seeds 0
+
+The oracle (`sc_jax.oracle`, at the `demo` preset's data size and optimisation) is trained on
+the demonstrations' phrasings (`split=train`) and evaluated on held-out ones (`split=test`).
+This evaluates the same trained LoRA (cached by `Oracle.adapter`, in `--out`) on the same
+episodes — `tasks.runner.sample_episodes` with one key gives the same scenes and variations
+for any split, only the phrasing drawn differs — once with held-out phrasings and once with
+training phrasings, and the expert on those episodes. A policy that generalised over
+phrasings perfectly would score the same on both; the difference is what the new wording
+costs, the rest of the gap to the expert is the closed loop. Prints one JSON line per (skill,
+seed), then a summary JSON object (`--out-json` also writes it with the rows).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--skills", nargs="+", default=["S2", "S3", "S8", "S13"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--out", default="runs/oracle_demo", help="the oracle's cache directory")
+    ap.add_argument("--out-json", default=None, help="also write the summary and rows here")
+    args = ap.parse_args()
+    if args.episodes < 1:
+        ap.error("--episodes must be positive")
+
+    from sc_jax import runtime
+
+    runtime.configure()
+    import jax.numpy as jnp
+    import numpy as np
+
+    import tasks
+    import train
+    from sc_jax.oracle import Oracle, config_for, episode_key
+    from tasks import runner
+
+    cfg = dataclasses.replace(train.presets()["demo"][1], stream=tuple(args.skills),
+                              progress=False)
+    log = train.Log(Path("/dev/null"))
+    train.ensure_base(cfg, log)
+    train.ensure_demos(cfg, log)
+    runtime.release_compiled()
+    o = Oracle(config_for(cfg.data, cfg.train, base=cfg.pretrain.out, out=args.out,
+                          episodes=args.episodes, progress=False))
+
+    rows = []
+    for skill in args.skills:
+        env = tasks.make(skill)
+        for seed in args.seeds:
+            adapters, _ = o.adapter(skill, seed)
+            key = episode_key(seed, skill)
+            row = {"skill": skill, "seed": seed}
+            for split in ("test", "train"):
+                eps = runner.sample_episodes(env, key, args.episodes, split)
+                res = o.rollout(env, key, eps, adapters)
+                row[f"oracle_{split}"] = float(np.mean(res.success))
+                row[f"distinct_phrasings_{split}"] = len(set(eps.instruction))
+            ctx = {"variation": jnp.asarray(eps.variation),
+                   "mode": jnp.full((args.episodes,), runner.EXPERT, jnp.int32)}
+            expert = runner.rollout(runner.scripted_policy(env), env, key, args.episodes,
+                                    episodes=eps, context=ctx)
+            row["expert"] = float(np.mean(expert.success))
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+        runtime.relieve_map_pressure(where=f"after {skill}")
+
+    mean = {k: float(np.mean([r[k] for r in rows])) for k in ("oracle_test", "oracle_train",
+                                                               "expert")}
+    summary = {"skills": args.skills, "seeds": args.seeds, "episodes": args.episodes,
+               "mean": mean, "machine": runtime.machine(), "code": runtime.code_version()}
+    print(json.dumps(summary))
+    if args.out_json:
+        Path(args.out_json).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
