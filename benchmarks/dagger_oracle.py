@@ -1,6 +1,7 @@
 """DAgger for the per-skill oracle: the scripted expert labels the states the LoRA policy visits.
 
     python benchmarks/dagger_oracle.py --skills S3 S13 S2 S8 --iterations 2 --collect 50
+    python benchmarks/dagger_oracle.py --skills S3 S13 --beta 0.5 --keep success
 
 `benchmarks/oracle_capacity.py` found the oracle's gap to the expert in the closed loop, not in
 the LoRA's capacity: more capacity fits the demonstrations better and does not succeed more
@@ -13,9 +14,12 @@ demonstrations of `data/demos`, 10 epochs, batch 32, Adam 1e-3):
   iteration k  `--collect` episodes (training phrasings, new scenes) of iteration k−1's policy,
                every step labelled by the expert (`tasks.runner.relabelled`: the learner's
                action is executed, the expert's recorded; the expert's phase machine advances
-               on the learner's states), all steps kept, successful or not; a fresh LoRA (the
-               oracle's init key and minibatch key) trained for the same epochs on the
-               demonstrations plus every collected set so far.
+               on the learner's states); with `--beta b` each step executes the expert's
+               action instead with probability b**k (Ross et al.'s mixture, β_k = b^k; the
+               default b = 0 is pure DAgger); `--keep all` keeps every collected episode,
+               `--keep success` only those that succeeded. A fresh LoRA (the oracle's init key
+               and minibatch key) is trained for the same epochs on the demonstrations plus
+               every collected set so far.
 
 Each iteration's policy is evaluated closed loop on the oracle's evaluation episodes of that
 seed (held-out phrasings, `--episodes`, the same for every iteration). Prints one JSON line per
@@ -43,10 +47,16 @@ def main() -> None:
     ap.add_argument("--collect", type=int, default=50,
                     help="learner episodes labelled by the expert per round")
     ap.add_argument("--episodes", type=int, default=200, help="evaluation episodes")
+    ap.add_argument("--beta", type=float, default=0.0,
+                    help="mixture base b: round k executes the expert's action with prob. b**k")
+    ap.add_argument("--keep", choices=("all", "success"), default="all",
+                    help="which collected episodes join the training set")
     ap.add_argument("--out", default=None, help="also write the summary and rows (JSON) here")
     args = ap.parse_args()
     if args.iterations < 1 or args.collect < 1 or args.episodes < 1:
         ap.error("--iterations, --collect and --episodes must be positive")
+    if not 0.0 <= args.beta <= 1.0:
+        ap.error(f"--beta must lie in [0, 1], got {args.beta}")
 
     from sc_jax import runtime
 
@@ -72,15 +82,15 @@ def main() -> None:
     o = Oracle(ocfg)
     learner = agent.make_agent(o.policy, ocfg.replan_every)
 
-    def collected_demos(env, eps, res) -> dataset.Demos:
-        rows, lens = dataset.from_trajectories(res.trajectory, res.length,
-                                               np.ones(len(res.length), bool))
+    def collected_demos(env, eps, res, keep) -> dataset.Demos:
+        rows, lens = dataset.from_trajectories(res.trajectory, res.length, keep)
         start = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
         return dataset.Demos(
             skill_id=env.skill_id, meta={"embodiment": env.embodiment.name},
             proprio=rows["proprio"], objects=rows["objects"], mask=rows["mask"],
             action=rows["action"], episode_start=start, episode_length=lens,
-            variation=np.asarray(eps.variation), instruction=list(eps.instruction))
+            variation=np.asarray(eps.variation)[keep],
+            instruction=[t for t, k in zip(eps.instruction, keep, strict=True) if k])
 
     rows = []
     for skill in args.skills:
@@ -104,15 +114,22 @@ def main() -> None:
                     ck = jax.random.fold_in(jax.random.key(1000 + seed), 100 * it + int(skill[1:]))
                     ceps = runner.sample_episodes(env, ck, args.collect, "train")
                     cctx = {**o.context(env, ceps), "variation": jnp.asarray(ceps.variation)}
+                    beta = args.beta ** it
+                    if beta > 0:  # else the unmixed program (no draw)
+                        cctx["beta"] = jnp.full((args.collect,), beta, jnp.float32)
                     tc = time.time()
                     res = runner.rollout(labeller, env, ck, args.collect, episodes=ceps,
                                          params=agent.agent_params(o.params, adapters),
                                          context=cctx, record=True)
-                    new = collected_demos(env, ceps, res)
-                    sets.append(new)
-                    collect = {"collect_success": float(np.mean(res.success)),
-                               "collect_steps": int(new.num_steps),
-                               "collect_s": round(time.time() - tc, 1)}
+                    keep = (np.asarray(res.success, bool) if args.keep == "success"
+                            else np.ones(args.collect, bool))
+                    collect = {"beta": beta, "collect_success": float(np.mean(res.success)),
+                               "collect_kept": int(keep.sum())}
+                    if keep.any():
+                        new = collected_demos(env, ceps, res, keep)
+                        sets.append(new)
+                        collect["collect_steps"] = int(new.num_steps)
+                    collect["collect_s"] = round(time.time() - tc, 1)
                     host = training.host_samples(sets, o.encoder, o.policy.chunk)
                     data = training.to_device(host)
                     state = training.init_state(
@@ -136,7 +153,8 @@ def main() -> None:
                                   if r["skill"] == s and r["iteration"] == it])) for it in its}
            for s in args.skills}
     summary = {"skills": args.skills, "seeds": args.seeds, "iterations": args.iterations,
-               "collect": args.collect, "episodes": args.episodes, "lr": cfg.train.lr,
+               "collect": args.collect, "beta": args.beta, "keep": args.keep,
+               "episodes": args.episodes, "lr": cfg.train.lr,
                "epochs": cfg.train.epochs, "batch_size": cfg.train.batch_size,
                "success": per,
                "success_mean": {it: float(np.mean([per[s][it] for s in args.skills]))

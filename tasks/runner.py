@@ -95,8 +95,11 @@ def relabelled(learner: Policy, labeller: Policy) -> Policy:
     advanced on those states (a scripted expert's phase machine follows the learner's progress
     through its waypoints, and moves on after a phase's timeout as it does when it acts itself).
     `params` are the learner's; `context` must hold what both read (for the agent and an
-    expert: `instruction` and `variation`). Cached: the same pair gives the same object (one
-    compile per skill).
+    expert: `instruction` and `variation`). With `context["beta"]` (a float in [0, 1]), each
+    step executes the labeller's action instead with probability beta (Ross et al.'s mixture
+    policy β·expert + (1 − β)·learner; the draw uses its own key, `fold_in(key, 1)`, so the
+    learner's and labeller's keys are those of the unmixed rollout). Cached: the same pair
+    gives the same object (one compile per skill and context structure).
     """
     def init(params, context, state):
         return (learner.init(params, context, state), labeller.init(None, context, state))
@@ -105,6 +108,9 @@ def relabelled(learner: Policy, labeller: Policy) -> Policy:
         k_learn, k_label = jax.random.split(key)
         action, c_learn = learner.apply(params, context, carry[0], state, k_learn)
         label, c_label = labeller.apply(None, context, carry[1], state, k_label)
+        if "beta" in context:
+            take = jax.random.uniform(jax.random.fold_in(key, 1)) < context["beta"]
+            action = jnp.where(take, label, action)
         return (action, label), (c_learn, c_label)
 
     cache_id = None

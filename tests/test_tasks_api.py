@@ -231,3 +231,15 @@ def test_relabelled_executes_the_learner_and_records_the_labeller(env):
     # where the expert does move the arm, the states part from the learner's at once
     assert not np.allclose(expert.trajectory["obs"]["proprio"][:, 1:steps, :3],
                            still.trajectory["obs"]["proprio"][:, 1:steps, :3], atol=1e-4)
+    # β = 1 (Ross et al.'s first round): every step executes the labeller, so the rollout is
+    # the expert's own — its states and its actions
+    ctx = {"variation": jnp.asarray(ep.variation), "mode": jnp.full((n,), runner.EXPERT, jnp.int32),
+           "beta": jnp.ones((n,))}
+    mixed = runner.rollout(runner.relabelled(runner.ZERO_POLICY, scripted), env,
+                           jax.random.key(6), n, steps, episodes=ep, context=ctx, record=True,
+                           compiler_options=runner.FAST_COMPILE)
+    for k in expert.trajectory["obs"]:
+        np.testing.assert_allclose(mixed.trajectory["obs"][k], expert.trajectory["obs"][k],
+                                   atol=1e-5, err_msg=k)
+    np.testing.assert_allclose(mixed.trajectory["action"][:, :steps],
+                               expert.trajectory["action"][:, :steps], atol=1e-6)
