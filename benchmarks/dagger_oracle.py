@@ -2,6 +2,7 @@
 
     python benchmarks/dagger_oracle.py --skills S3 S13 S2 S8 --iterations 2 --collect 50
     python benchmarks/dagger_oracle.py --skills S3 S13 --beta 0.5 --keep success
+    python benchmarks/dagger_oracle.py --skills S3 S13 --labels first
 
 `benchmarks/oracle_capacity.py` found the oracle's gap to the expert in the closed loop, not in
 the LoRA's capacity: more capacity fits the demonstrations better and does not succeed more
@@ -19,7 +20,12 @@ demonstrations of `data/demos`, 10 epochs, batch 32, Adam 1e-3):
                default b = 0 is pure DAgger); `--keep all` keeps every collected episode,
                `--keep success` only those that succeeded. A fresh LoRA (the oracle's init key
                and minibatch key) is trained for the same epochs on the demonstrations plus
-               every collected set so far.
+               every collected set so far. The policy predicts a chunk of z actions and an
+               end-effector trace; on a collected state only the first action is the expert's
+               answer there (the later ones are its labels at states the learner reached, the
+               trace is the learner's path): `--labels all` trains on them as on a
+               demonstration, `--labels first` masks the rest of the chunk and the trace of
+               the collected rows (`valid[:, 1:]`, `trace_valid` = 0).
 
 Each iteration's policy is evaluated closed loop on the oracle's evaluation episodes of that
 seed (held-out phrasings, `--episodes`, the same for every iteration). Prints one JSON line per
@@ -51,6 +57,8 @@ def main() -> None:
                     help="mixture base b: round k executes the expert's action with prob. b**k")
     ap.add_argument("--keep", choices=("all", "success"), default="all",
                     help="which collected episodes join the training set")
+    ap.add_argument("--labels", choices=("all", "first"), default="all",
+                    help="collected rows: train on the whole chunk and trace, or the first action")
     ap.add_argument("--out", default=None, help="also write the summary and rows (JSON) here")
     args = ap.parse_args()
     if args.iterations < 1 or args.collect < 1 or args.episodes < 1:
@@ -131,6 +139,9 @@ def main() -> None:
                         collect["collect_steps"] = int(new.num_steps)
                     collect["collect_s"] = round(time.time() - tc, 1)
                     host = training.host_samples(sets, o.encoder, o.policy.chunk)
+                    if args.labels == "first":  # rows after the demonstrations' are collected
+                        host["valid"][demos.num_steps:, 1:] = 0.0
+                        host["trace_valid"][demos.num_steps:] = 0.0
                     data = training.to_device(host)
                     state = training.init_state(
                         policy_lib.init_adapters(k_init, o.policy, ocfg.rank), o.opt)
@@ -154,6 +165,7 @@ def main() -> None:
            for s in args.skills}
     summary = {"skills": args.skills, "seeds": args.seeds, "iterations": args.iterations,
                "collect": args.collect, "beta": args.beta, "keep": args.keep,
+               "labels": args.labels,
                "episodes": args.episodes, "lr": cfg.train.lr,
                "epochs": cfg.train.epochs, "batch_size": cfg.train.batch_size,
                "success": per,
