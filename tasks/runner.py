@@ -109,6 +109,9 @@ def relabelled(learner: Policy, labeller: Policy) -> Policy:
         action, c_learn = learner.apply(params, context, carry[0], state, k_learn)
         label, c_label = labeller.apply(None, context, carry[1], state, k_label)
         if "beta" in context:
+            if "action_noise" in context:  # `rollout` draws the noise from fold_in(key, 1) too
+                raise ValueError("relabelled: context['beta'] and context['action_noise'] "
+                                 "share a key; use one of them")
             take = jax.random.uniform(jax.random.fold_in(key, 1)) < context["beta"]
             action = jnp.where(take, label, action)
         return (action, label), (c_learn, c_label)

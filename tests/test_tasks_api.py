@@ -243,3 +243,7 @@ def test_relabelled_executes_the_learner_and_records_the_labeller(env):
                                    atol=1e-5, err_msg=k)
     np.testing.assert_allclose(mixed.trajectory["action"][:, :steps],
                                expert.trajectory["action"][:, :steps], atol=1e-6)
+    with pytest.raises(ValueError, match="share a key"):  # β's draw and DART's noise
+        runner.rollout(runner.relabelled(runner.ZERO_POLICY, scripted), env, jax.random.key(6),
+                       n, steps, episodes=ep, record=True, compiler_options=runner.FAST_COMPILE,
+                       context={**ctx, "action_noise": jnp.full((n,), 0.1)})
