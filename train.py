@@ -264,6 +264,18 @@ def ensure_demos(cfg: RunConfig, log: Log) -> dict:
 METHODS = ("skillscrafter", "seqft")  # what `--methods` can name
 
 
+def prepare_inputs(preset: str, skills) -> tuple[RunConfig, dict]:
+    """`preset`'s config over `skills` (no progress bars), with its frozen base and its
+    demonstrations made if missing (`ensure_base`, `ensure_demos`) and the compiled programs of
+    making them released: what the oracle benchmarks start from. Returns `(cfg, demos)`."""
+    cfg = dataclasses.replace(presets()[preset][1], stream=tuple(skills), progress=False)
+    log = Log(Path(os.devnull))
+    ensure_base(cfg, log)
+    demos = ensure_demos(cfg, log)
+    runtime.release_compiled()
+    return cfg, demos
+
+
 def make_method(name: str, cfg: RunConfig, params, pc, encoder):
     from sc_jax.methods import SeqFT, SkillsCrafter
 

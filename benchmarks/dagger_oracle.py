@@ -35,7 +35,6 @@ seed (held-out phrasings, `--episodes`, the same for every iteration). Prints on
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -80,12 +79,7 @@ def main() -> None:
     from sc_jax.oracle import Oracle, config_for, episode_key, train_epochs
     from tasks import dataset, runner
 
-    cfg = dataclasses.replace(train.presets()["demo"][1], stream=tuple(args.skills),
-                              progress=False)
-    log = train.Log(Path("/dev/null"))
-    train.ensure_base(cfg, log)
-    demos_all = train.ensure_demos(cfg, log)  # the demo preset's own training sets
-    runtime.release_compiled()
+    cfg, demos_all = train.prepare_inputs("demo", args.skills)  # the demo's training sets
     ocfg = config_for(cfg.data, cfg.train, base=cfg.pretrain.out, progress=False)
     o = Oracle(ocfg)
     learner = agent.make_agent(o.policy, ocfg.replan_every)

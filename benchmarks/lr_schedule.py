@@ -41,7 +41,6 @@ def main() -> None:
     from sc_jax import runtime
 
     runtime.configure()
-    import dataclasses
     import math
 
     import numpy as np
@@ -52,12 +51,7 @@ def main() -> None:
     from sc_jax.oracle import Oracle, config_for, episode_key, train_episodes
     from tasks import dataset, runner
 
-    cfg = dataclasses.replace(train.presets()["demo"][1], stream=tuple(args.skills),
-                              progress=False)
-    log = train.Log(Path("/dev/null"))
-    train.ensure_base(cfg, log)
-    train.ensure_demos(cfg, log)
-    runtime.release_compiled()
+    cfg, _ = train.prepare_inputs("demo", args.skills)
     t = cfg.train
     ocfg = config_for(cfg.data, t, base=cfg.pretrain.out, progress=False)
     o = Oracle(ocfg)

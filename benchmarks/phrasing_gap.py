@@ -16,7 +16,6 @@ seed), then a summary JSON object (`--out-json` also writes it with the rows).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -47,12 +46,7 @@ def main() -> None:
     from sc_jax.oracle import Oracle, config_for, episode_key
     from tasks import runner
 
-    cfg = dataclasses.replace(train.presets()["demo"][1], stream=tuple(args.skills),
-                              progress=False)
-    log = train.Log(Path("/dev/null"))
-    train.ensure_base(cfg, log)
-    train.ensure_demos(cfg, log)
-    runtime.release_compiled()
+    cfg, _ = train.prepare_inputs("demo", args.skills)
     o = Oracle(config_for(cfg.data, cfg.train, base=cfg.pretrain.out, out=args.out,
                           episodes=args.episodes, progress=False))
 
