@@ -77,16 +77,17 @@ def make_agent(config: policy_lib.PolicyConfig, replan_every: int = 1) -> runner
         replan = carry["step"] >= replan_every
         # A select, not `lax.cond`: under the rollout's vmap a cond is a select anyway (both
         # branches run; chunked execution is a behavioural choice, not a saving), and with
-        # `lax.cond` here the policy inside `tasks.runner.rollout`'s vmapped `while_loop`
-        # computed other actions than the same policy applied to the same observations outside
-        # it whenever adapters were given (measured with jax 0.10 on CPU: first-step yaw −0.10
-        # instead of −0.92; LoRA oracles at 0–3% success while teacher-forced errors were
-        # small). `tests/test_stream.py` checks rollout actions against direct application.
+        # `lax.cond` here the policy inside the vmapped `while_loop` of `tasks.runner.rollout`
+        # (its fused engine, then the only one) computed other actions than the same policy
+        # applied to the same observations outside it whenever adapters were given (measured
+        # with jax 0.10 on CPU: first-step yaw −0.10 instead of −0.92; LoRA oracles at 0–3%
+        # success while teacher-forced errors were small). `tests/test_stream.py` checks
+        # rollout actions against direct application.
         chunk = jnp.where(replan, plan(None), carry["chunk"])
         step = jnp.where(replan, 0, carry["step"])
         return chunk[step], {"chunk": chunk, "step": step + 1}
 
-    return runner.Policy(init, apply, f"agent/{config!r}/{replan_every}")
+    return runner.Policy(init, apply, f"agent/{config!r}/{replan_every}", obs_only=True)
 
 
 def instruction_context(encoder: text_lib.TextEncoder, embodiment: str):

@@ -25,7 +25,7 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from tasks.core import SkillEnv
+from tasks.core import SkillEnv, tree_where
 
 
 class Policy(NamedTuple):
@@ -34,6 +34,9 @@ class Policy(NamedTuple):
     # A name for what the two functions compute (their code is hashed separately), for the
     # store of exported rollout programs (`_exported`); None keeps the policy out of it.
     cache_id: str | None = None
+    # True: the policy reads only `state.obs` (and `state.done`), as a learned policy does; its
+    # programs are then given the state without `data` and `info` (fewer arguments per step).
+    obs_only: bool = False
 
 
 class Episodes(NamedTuple):
@@ -180,10 +183,108 @@ def _replicated(env: SkillEnv, mesh: jax.sharding.Mesh):
     return jax.device_put(env.mjx_model, NamedSharding(mesh, P()))
 
 
+def _batch_constraint(tree: Any, mesh: jax.sharding.Mesh | None) -> Any:
+    """Pin every leaf (leading episode axis) to the batch sharding, so that each program's
+    outputs enter the next program as its inputs were laid out (no reshard, no recompile)."""
+    if mesh is None:
+        return tree
+    s = NamedSharding(mesh, P("batch"))
+    return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, s), tree)
+
+
+# ----- the rollout's programs ----------------------------------------------------------------
+# A rollout is four programs, each vmapped over episodes, driven step by step from Python:
+#   reset(model, keys, variation) -> (state, key, t)            per skill
+#   init(params, context, state) -> carry                        per skill and policy
+#   act(params, context, carry, state, key, t, max_steps)
+#       -> {action, carry, key[, noise key][, recorded obs and action]}  per skill and policy
+#   step(model, state, t, action, max_steps[, noise, noise key]) -> (state, t)   per skill
+# The skill's MJX programs (reset, step: nearly all of a rollout's compile) do not depend on
+# the policy, so a skill's scripted-expert rollouts (demonstrations) and every agent's
+# rollouts (evaluation) share them; a new policy costs only its own small programs (measured
+# 2026-12-19 on S6 / S11 / S13: 1.4–2.4 s of compile, against 25–48 s for the whole rollout
+# compiled as one `while_loop` program as before). An episode that is done (or has run
+# `max_steps` steps) is held: `step` keeps its state and count, `act` records zeros for it.
+# Results equal those of the single-program rollout bit for bit (success, lengths, recorded
+# trajectories: the S6 / S11 / S13 agent rollouts and `tests/test_exported.py`).
+
+
 @functools.lru_cache(maxsize=64)
-def _compiled(env: SkillEnv, policy: Policy, max_steps: int, record: bool,
-              options: tuple = ()):
-    """One jitted program per (skill, policy, horizon, record, XLA compile options).
+def _env_fns(env: SkillEnv, mesh: jax.sharding.Mesh | None) -> dict[str, Callable]:
+    """The skill's `reset` and `step` (unjitted, vmapped)."""
+
+    def reset_one(model, key, variation):
+        k_reset, k_run = jax.random.split(key)
+        return env._reset(model, k_reset, variation), k_run, jnp.zeros((), jnp.int32)
+
+    def step_one(model, state, t, action, max_steps, noise=None, noise_key=None):
+        if noise is not None:  # DART noise (see `act_one`), added here as in one program
+            eps = noise * jax.random.normal(noise_key, action.shape)
+            action = action + eps.at[-1].set(0.0)
+        active = (t < max_steps) & ~state.done
+        new = env._step(model, state, action)
+        return tree_where(active, new, state), jnp.where(active, t + 1, t)
+
+    def reset(model, keys, variation):
+        return _batch_constraint(jax.vmap(reset_one, (None, 0, 0))(model, keys, variation), mesh)
+
+    def step(model, state, t, action, max_steps):
+        out = jax.vmap(step_one, (None, 0, 0, 0, None))(model, state, t, action, max_steps)
+        return _batch_constraint(out, mesh)
+
+    def noisy_step(model, state, t, action, max_steps, noise, noise_key):
+        out = jax.vmap(step_one, (None, 0, 0, 0, None, 0, 0))(model, state, t, action,
+                                                               max_steps, noise, noise_key)
+        return _batch_constraint(out, mesh)
+
+    return {"reset": reset, "step": step, "noisy_step": noisy_step}
+
+
+@functools.lru_cache(maxsize=64)
+def _policy_fns(env: SkillEnv, policy: Policy, record: bool,
+                mesh: jax.sharding.Mesh | None) -> dict[str, Callable]:
+    """The policy's `init` and `act` on the skill's states (unjitted, vmapped)."""
+
+    def act_one(params, context, carry, state, k, t, max_steps):
+        k, k_act = jax.random.split(k)
+        action, carry = policy.apply(params, context, carry, state, k_act)
+        label = action
+        if isinstance(action, tuple):  # (executed, recorded): see `relabelled`
+            action, label = action
+        # DART-style noise injection (Laskey et al. 2017): with `context["action_noise"]` (σ
+        # per episode) the arm commands executed are the policy's plus N(0, σ²) (the gripper
+        # command is not perturbed), and the recorded action is the policy's own. The noise
+        # is drawn and added in `noisy_step` from the key returned here: with the sum in the
+        # same program as the step that consumes it, it rounds as in the fused engine.
+        out = {"action": action, "carry": carry, "key": k}
+        if isinstance(context, dict) and "action_noise" in context:
+            out["noise_key"] = jax.random.fold_in(k_act, 1)
+        if record:
+            active = (t < max_steps) & ~state.done
+            out["rec"] = {"obs": jax.tree.map(lambda x: jnp.where(active, x, jnp.zeros_like(x)),
+                                              state.obs),
+                          "action": jnp.where(active, label, jnp.zeros_like(label))}
+        return out
+
+    def init(params, context, state):
+        return _batch_constraint(jax.vmap(policy.init, (None, 0, 0))(params, context, state),
+                                 mesh)
+
+    def act(params, context, carry, state, k, t, max_steps):
+        out = jax.vmap(act_one, (None, 0, 0, 0, 0, 0, None))(params, context, carry, state, k,
+                                                              t, max_steps)
+        return _batch_constraint(out, mesh)
+
+    return {"init": init, "act": act}
+
+
+@functools.lru_cache(maxsize=64)
+def _fused_program(env: SkillEnv, policy: Policy, max_steps: int, record: bool,
+                   options: tuple = ()):
+    """`rollout(engine="fused")`: the whole rollout as one jitted program per (skill, policy,
+    horizon, record, XLA compile options) — the engine before 2026-12-19, kept as the reference
+    the step-wise engine is tested and benchmarked against (`tests/test_rollout_engine.py`,
+    `benchmarks/rollout_engine.py`). Not in the store of exported programs, and not locked.
 
     Each episode runs in a `lax.while_loop` that stops when it is done; under `vmap` the loop
     runs until every episode of the batch is done and freezes the finished ones, so a batch
@@ -237,6 +338,11 @@ def _compiled(env: SkillEnv, policy: Policy, max_steps: int, record: bool,
     return jax.jit(batched, compiler_options=dict(options) or None)
 
 
+@functools.lru_cache(maxsize=256)
+def _jitted(fn: Callable, options: tuple = (), donate: tuple = ()) -> Callable:
+    return jax.jit(fn, compiler_options=dict(options) or None, donate_argnums=donate)
+
+
 def lock_dir(cache: str | Path) -> Path:
     """Where `_first_call_lock` keeps its lock files: beside the cache directory (not in it,
     which belongs to JAX)."""
@@ -250,13 +356,16 @@ _called: set = set()  # (program, argument shapes) this process has already run
 @contextlib.contextmanager
 def _first_call_lock(skill_id: str, fn, args):
     """Across processes sharing the persistent compilation cache, one compiles a skill's
-    rollout program at a time, the first call of each program holding an exclusive lock.
+    rollout programs at a time, the first rollout of each (skill, policy, argument shapes)
+    holding the skill's exclusive lock while it finds or compiles its programs.
 
     `train.py --method-processes 2` runs two methods' streams side by side, in step: without
-    the lock both compile the same rollouts at once (a policy rollout costs 20–50 s of compile,
-    and two compiles on 2 cores take as long as the stage saved). With it the second process waits,
-    then loads the program from the cache (measured by `make demo`'s stage times). Calls after
-    the first, and processes without a cache directory, do not lock.
+    the lock both compile the same programs at once (a skill's MJX programs cost 20–50 s of
+    compile, and two compiles on 2 cores take as long as the stage saved). With it the second
+    process waits, then loads the programs from the cache. Since the step-wise engine
+    (2026-12-19) a skill's MJX programs are usually compiled once, by its demonstrations, and an
+    agent's first rollout of the skill compiles only the policy's two small programs. Calls
+    after the first, and processes without a cache directory, do not lock.
     """
     sig = (id(fn), tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(args)
                          if hasattr(x, "shape")))
@@ -285,11 +394,12 @@ def _first_call_lock(skill_id: str, fn, args):
 
 
 # ----- exported programs: a cached rollout without tracing ---------------------------------
-# A persistent-cache hit still traces and lowers the rollout to form its key: 10–18 s for an MJX
-# skill (`sc_jax.runtime.compile_clock`; the S13 expert rollout: 15.7 s in a fresh process with
-# the program in the cache, 2.7 s from its exported form). So the first process to run a
-# program also stores it exported (`jax.export`, StableHLO) under a key of everything the trace
-# depends on, and later processes load that and go straight to the (cached) XLA compile.
+# A persistent-cache hit still traces and lowers a program to form its key: 10–18 s for an MJX
+# skill's fused rollout (`sc_jax.runtime.compile_clock`; the S13 expert rollout: 15.7 s in a
+# fresh process with the program in the cache, 2.7 s from its exported form). So the first
+# process to run one of a rollout's programs also stores it exported (`jax.export`, StableHLO)
+# under a key of everything the trace depends on, and later processes load that and go
+# straight to the (cached) XLA compile.
 # A new code version makes every stored program unreachable (the key hashes the source), so the
 # store is bounded: loading a program marks it used (mtime), and storing one removes the least
 # recently used beyond `exports_budget()` (`SC_JAX_EXPORTS_MAX_MB`, default 512; the `make demo`
@@ -375,17 +485,23 @@ def _scene_digest(skill: SkillEnv) -> str:
     return hashlib.sha256(skill.build_xml().encode()).hexdigest()
 
 
-def _exported(skill: SkillEnv, policy: Policy, max_steps: int, record: bool, call: tuple,
-              options: tuple = ()):
-    """The rollout program of `_compiled(skill, policy, max_steps, record)` loaded from its
-    exported form, stored on first use; None where that is off: no compilation cache
-    directory, a policy without `cache_id`, or no `flatbuffers` (which `jax.export`
-    serialisation needs). A stored form that does not load is made again. `options` (XLA
-    compile options) apply to the compile of the loaded form only: the stored form is traced
-    without them (`jax.jit` refuses options on a nested jit), so it is one for any options.
+_EXPORT_MAGIC = b"SCJX2\n"  # file layout: magic, 8-byte length, pickled output tree, StableHLO
+
+
+def _exported(skill: SkillEnv, name: str, fn: Callable, call: tuple, options: tuple = (),
+              donate: tuple = ()):
+    """The program `fn` (one of a rollout's four, named `name`: which program, and for the
+    policy's, the policy's `cache_id`) loaded from its exported form for arguments like
+    `call`, stored on first use; None where that is off: no compilation cache directory, or no
+    `flatbuffers` (which `jax.export` serialisation needs). The stored form takes and returns
+    flat leaves (an MJX state is a custom pytree, which export does not serialise); the
+    output's tree structure is stored beside it, pickled. A stored form that does not load is
+    made again. `options` (XLA compile options) apply to the compile of the loaded form only:
+    the stored form is traced without them (`jax.jit` refuses options on a nested jit), so it
+    is one for any options. Returns a function of the same arguments as `fn`.
     """
     cache = jax.config.jax_compilation_cache_dir
-    if not cache or policy.cache_id is None:
+    if not cache:
         return None
     try:
         import flatbuffers  # noqa: F401 - what `jax.export` serialisation needs
@@ -393,6 +509,7 @@ def _exported(skill: SkillEnv, policy: Policy, max_steps: int, record: bool, cal
     except ImportError:
         return None
     import hashlib
+    import pickle
     import re
 
     leaves, tree = jax.tree.flatten(call)
@@ -401,17 +518,22 @@ def _exported(skill: SkillEnv, policy: Policy, max_steps: int, record: bool, cal
     # named by address: those differ between processes, and the arrays are the model's, which
     # the scene's MJCF (hashed) determines.
     structure = re.sub(r" at 0x[0-9a-f]+", "", str(tree))
-    key = hashlib.sha256(repr((_code_digest(), skill.skill_id, _scene_digest(skill),
-                               policy.cache_id, max_steps, record, structure, spec)).encode()
-                         ).hexdigest()[:32]
-    prog = _programs.get((key, options))
+    key = hashlib.sha256(repr((_code_digest(), skill.skill_id, _scene_digest(skill), name,
+                               structure, spec)).encode()).hexdigest()[:32]
+    prog = _programs.get((key, options, donate))
     if prog is not None:
         return prog
     path = exports_dir(cache) / f"{skill.skill_id}-{key}.jaxexport"
-    exp = None
+    exp = out_tree = None
     if path.exists():
         try:
-            exp = export.deserialize(bytearray(path.read_bytes()))
+            raw = path.read_bytes()
+            if not raw.startswith(_EXPORT_MAGIC):
+                raise ValueError("not an exported rollout program")
+            at = len(_EXPORT_MAGIC)
+            size = int.from_bytes(raw[at:at + 8], "little")
+            out_tree = pickle.loads(raw[at + 8:at + 8 + size])
+            exp = export.deserialize(bytearray(raw[at + 8 + size:]))
         except Exception:  # noqa: BLE001 - a torn or stale file (or pruned): export again
             exp = None
         else:
@@ -420,21 +542,30 @@ def _exported(skill: SkillEnv, policy: Policy, max_steps: int, record: bool, cal
             except OSError:
                 pass
     if exp is None:
-        fn = _compiled(skill, policy, max_steps, record)
-        flat = jax.jit(lambda *xs: fn(*jax.tree.unflatten(tree, xs)))
-        blob = export.export(flat)(*[jax.ShapeDtypeStruct(x.shape, x.dtype,
-                                                          sharding=getattr(x, "sharding", None))
-                                     for x in leaves]).serialize()
+        trees = []
+
+        def flat_fn(*xs):
+            out, out_def = jax.tree.flatten(fn(*jax.tree.unflatten(tree, xs)))
+            trees.append(out_def)
+            return out
+
+        blob = export.export(jax.jit(flat_fn))(
+            *[jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None))
+              for x in leaves]).serialize()
+        out_tree = trees[0]
+        tree_blob = pickle.dumps(out_tree)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_bytes(blob)
+        tmp.write_bytes(_EXPORT_MAGIC + len(tree_blob).to_bytes(8, "little") + tree_blob + blob)
         os.replace(tmp, path)
         prune_exports(path.parent, keep=path)
         # Run what a later process will load, so that both compile the same module (and the
         # second finds it in the compilation cache).
         exp = export.deserialize(bytearray(blob))
-    prog = jax.jit(exp.call, compiler_options=dict(options) or None)
-    _programs[(key, options)] = prog
+    # Called with `fn`'s arguments, flattened inside the jit (its C++ dispatch, not Python).
+    prog = jax.jit(lambda *args: jax.tree.unflatten(out_tree, exp.call(*jax.tree.leaves(args))),
+                   compiler_options=dict(options) or None, donate_argnums=donate)
+    _programs[(key, options, donate)] = prog
     return prog
 
 
@@ -451,6 +582,7 @@ def rollout(
     episodes: Episodes | None = None,
     record: bool = False,
     compiler_options: dict[str, Any] | None = None,
+    engine: str = "steps",
 ) -> RolloutResult:
     """Run `num_episodes` episodes of `skill` under `policy`, vmapped, for `max_steps` steps.
 
@@ -475,7 +607,17 @@ def rollout(
         halves the backend compile and runs slower (2026-12-18, S11's 16 recorded expert
         episodes: backend 42 → 21 s, run 1.2 → 5.5 s): for short rollouts run once, as in
         tests. Results agree with the default level's to rounding, amplified by contacts.
+      engine: `"steps"` (default): the rollout's four programs (the skill's reset and step, the
+        policy's init and act; see above) driven step by step from Python, every 4 steps
+        stopping once no episode runs, so that a skill's MJX programs serve every policy.
+        `"fused"`: the rollout as one `while_loop` program per skill and policy (the engine
+        before 2026-12-19; the reference of `tests/test_rollout_engine.py` and
+        `benchmarks/rollout_engine.py`). Scripted policies give the same numbers bit for bit
+        in both; a learned policy's actions differ at rounding level (XLA compiles it
+        differently inside the loop), which contacts can amplify.
     """
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be at least 1, got {max_steps}")
     if episodes is None:
         episodes = sample_episodes(skill, key, num_episodes, split)
     n = len(episodes.variation)
@@ -483,7 +625,7 @@ def rollout(
         context = context(episodes)
     if context is None:
         context = {"variation": jnp.asarray(episodes.variation)}
-    args = (jnp.asarray(episodes.variation),)
+    variation = jnp.asarray(episodes.variation)
     keys = episodes.keys
     model = skill.mjx_model
     mesh = _mesh(n)
@@ -491,21 +633,74 @@ def rollout(
         shard, rep = NamedSharding(mesh, P("batch")), NamedSharding(mesh, P())
         keys = jax.device_put(keys, shard)
         context = jax.tree.map(lambda x: jax.device_put(jnp.asarray(x), shard), context)
-        args = tuple(jax.device_put(a, shard) for a in args)
+        variation = jax.device_put(variation, shard)
         model = _replicated(skill, mesh)
         params = jax.device_put(params, rep)
     options = tuple(sorted((compiler_options or {}).items()))
-    fn = _compiled(skill, policy, max_steps, record, options)
-    call = (model, params, context, keys, *args)
-    with _first_call_lock(skill.skill_id, fn, call[1:]):
-        exported = _exported(skill, policy, max_steps, record, call, options)
-        out = fn(*call) if exported is None else exported(*jax.tree.leaves(call))
-    out = jax.device_get(out)
+    if engine == "fused":
+        out = jax.device_get(_fused_program(skill, policy, max_steps, record, options)(
+            model, params, context, keys, variation))
+        return RolloutResult(success=np.asarray(out["success"]), length=np.asarray(out["length"]),
+                             nan=np.asarray(out["nan"]), variation=episodes.variation,
+                             instruction=episodes.instruction, trajectory=out.get("trajectory"))
+    if engine != "steps":
+        raise ValueError(f"engine must be 'steps' or 'fused', not {engine!r}")
+    env_fns, pol_fns = _env_fns(skill, mesh), _policy_fns(skill, policy, record, mesh)
+    horizon = jnp.asarray(max_steps, jnp.int32)
+    if mesh is not None:
+        horizon = jax.device_put(horizon, rep)
+    pol_id = None if policy.cache_id is None else f"{policy.cache_id}/record={record}"
+
+    progs: dict[str, Callable] = {}  # found once: every step's arguments have the same shapes
+
+    def run(name, fns, cache_id, *call, donate=()):
+        prog = progs.get(name)
+        if prog is None:
+            if cache_id is not None:
+                prog = _exported(skill, f"{name}/{cache_id}", fns[name], call, options, donate)
+            if prog is None:
+                prog = _jitted(fns[name], options, donate)
+            progs[name] = prog
+        return prog(*call)
+
+    with _first_call_lock(skill.skill_id, _jitted(pol_fns["act"], options), (params, context)):
+        state, k, t = run("reset", env_fns, "env", model, keys, variation)
+        seen = (lambda s: s.replace(data=None, info={})) if policy.obs_only else (lambda s: s)
+        carry = run("init", pol_fns, pol_id, params, context, seen(state))
+        recorded = []
+        for i in range(max_steps):
+            out = run("act", pol_fns, pol_id, params, context, carry, seen(state), k, t, horizon)
+            carry, k = out["carry"], out["key"]
+            if record:
+                recorded.append(out["rec"])
+            if "noise_key" in out:
+                state, t = run("noisy_step", env_fns, "env", model, state, t, out["action"],
+                               horizon, context["action_noise"], out["noise_key"],
+                               donate=(1, 2))
+            else:
+                state, t = run("step", env_fns, "env", model, state, t, out["action"], horizon,
+                               donate=(1, 2))
+            # Every 4 steps, stop once no episode is running (a finished batch costs no more
+            # steps; the held episodes would not change).
+            if i % 4 == 3 and not np.any(jax.device_get((t < max_steps) & ~state.done)):
+                break
+    out = jax.device_get({"success": state.metrics["success"], "nan": state.metrics["nan"],
+                          "length": t})
+    trajectory = None
+    if record:
+        steps = jax.device_get(recorded)
+
+        def stack(*xs):
+            a = np.stack(xs, axis=1)  # [N, steps run, ...]
+            pad = np.zeros((a.shape[0], max_steps - a.shape[1]) + a.shape[2:], a.dtype)
+            return np.concatenate([a, pad], axis=1)
+
+        trajectory = jax.tree.map(stack, *steps)
     return RolloutResult(
         success=np.asarray(out["success"]),
         length=np.asarray(out["length"]),
         nan=np.asarray(out["nan"]),
         variation=episodes.variation,
         instruction=episodes.instruction,
-        trajectory=out.get("trajectory"),
+        trajectory=trajectory,
     )

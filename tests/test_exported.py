@@ -57,15 +57,18 @@ def test_a_later_process_loads_the_exported_rollout_with_the_same_numbers(tmp_pa
     first = _run(cache, tmp_path / "first.npz")
     second = _run(cache, tmp_path / "second.npz", "check")
     assert plain == {"traces": 1, "programs": 0, "unknown_option": "refused"}
-    assert first == {"traces": 1, "programs": 1}  # traced once, to export it
+    # Traced once, to export it. Four programs: the skill's reset and step, the policy's init
+    # and act (`tasks.runner.rollout`).
+    assert first == {"traces": 1, "programs": 4}
     # Loaded: the rollout was not traced.
-    assert second == {"traces": 0, "programs": 1, "unknown_option": "refused"}
+    assert second == {"traces": 0, "programs": 4, "unknown_option": "refused"}
     stored = list((tmp_path / "xla.exports").iterdir())
-    assert len(stored) == 1 and stored[0].name.startswith("S13-")
-    # A torn store entry is exported again, not trusted.
-    stored[0].write_bytes(b"not a program")
+    assert len(stored) == 4 and all(f.name.startswith("S13-") for f in stored)
+    # Torn store entries are exported again, not trusted.
+    for f in stored:
+        f.write_bytes(b"not a program")
     torn = _run(cache, tmp_path / "torn.npz")
-    assert torn == {"traces": 1, "programs": 1}
+    assert torn == {"traces": 1, "programs": 4}
     a = np.load(tmp_path / "plain.npz")
     for name in ("first", "second", "torn"):
         b = np.load(tmp_path / f"{name}.npz")

@@ -468,9 +468,10 @@ def test_no_sot_drops_the_penalty(two_stage_data, encoder):
 
 @pytest.mark.xdist_group("stream-rollout")  # needs no toy run: free to run beside it
 def test_rollout_actions_equal_the_policy_applied_to_the_recorded_observations():
-    """Inside `tasks.runner.rollout` (vmap of a while_loop) the agent acts exactly as the
-    policy applied to the same observations outside it — with adapters on, including the
-    action head's (measured once to differ when the agent used `lax.cond`)."""
+    """Inside `tasks.runner.rollout` (its step-wise engine: the agent's act program, vmapped)
+    the agent acts as the policy applied to the same observations outside it — with adapters
+    on, including the action head's (measured once to differ inside the fused engine's
+    while_loop when the agent used `lax.cond`)."""
     from sc_jax import agent
     from tasks import runner
 
