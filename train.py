@@ -55,7 +55,10 @@ class DataConfig:
     sim_episodes: int = 800  # per Franka (simulated) skill, as the paper
     real_episodes: int = 100  # per UR5 ("real-world") skill
     seed: int = 0
-    batch: int = 256  # vmapped episodes per generation batch
+    # Vmapped episodes per generation batch; the batch decides which episodes are drawn. 200 =
+    # the evaluation's episodes, so demonstrations and evaluations share each skill's MJX
+    # programs (`tasks.generate.DEFAULT_BATCH`; 256 until 2026-12-19).
+    batch: int = 200
     # DART noise injection (`tasks.generate`): σ of the Gaussian on the executed arm commands
     # while the labels stay the expert's; 0 records the expert's own trajectories.
     action_noise: float = 0.0
@@ -218,12 +221,16 @@ def ensure_base(cfg: RunConfig, log: Log):
 
 def demos_unfit(meta: dict, episodes: int, want: int, data: DataConfig) -> str | None:
     """Why a stored dataset (`meta`, `episodes`) cannot serve as `want` demonstrations made as
-    `data` says (too few, another seed, another action noise), or None if it can. Datasets
-    written before the action-noise option hold the expert's own trajectories (σ = 0)."""
+    `data` says (too few, another seed, action noise or generation batch), or None if it can.
+    Datasets written before the action-noise option hold the expert's own trajectories (σ = 0);
+    those written before the batch was recorded were generated in batches of 256."""
     noise = meta.get("action_noise", 0.0)
-    if episodes < want or meta.get("seed") != data.seed or noise != data.action_noise:
-        return (f"has {episodes} episodes (seed {meta.get('seed')}, action noise {noise}), "
-                f"need {want} (seed {data.seed}, action noise {data.action_noise})")
+    batch = meta.get("batch", 256)
+    if (episodes < want or meta.get("seed") != data.seed or noise != data.action_noise
+            or batch != data.batch):
+        return (f"has {episodes} episodes (seed {meta.get('seed')}, action noise {noise}, "
+                f"batch {batch}), need {want} (seed {data.seed}, action noise "
+                f"{data.action_noise}, batch {data.batch})")
     return None
 
 

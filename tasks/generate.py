@@ -15,9 +15,13 @@ import time
 import numpy as np
 
 DEFAULT_OUT = "data/demos"
+# Episodes per vmapped generation batch: the evaluation's episodes per skill (`train.py`'s
+# `episodes`, the oracle's), so that a skill's demonstrations and its evaluations run the same
+# MJX programs (`tasks.runner.rollout`) and it compiles once. 256 until 2026-12-19.
+DEFAULT_BATCH = 200
 
 
-def generate_demos(env, num_episodes: int, seed: int = 0, batch: int = 256,
+def generate_demos(env, num_episodes: int, seed: int = 0, batch: int = DEFAULT_BATCH,
                    max_steps: int | None = None, progress: bool = True,
                    max_attempts: int | None = None, action_noise: float = 0.0):
     """Collect `num_episodes` successful expert episodes of `env`.
@@ -105,7 +109,8 @@ def in_processes(fn, jobs: list[tuple], workers: int):
 
 
 def generate_skill(skill: str, episodes: int, out: str = DEFAULT_OUT, seed: int = 0,
-                   batch: int = 256, progress: bool = True, action_noise: float = 0.0) -> dict:
+                   batch: int = DEFAULT_BATCH, progress: bool = True,
+                   action_noise: float = 0.0) -> dict:
     """Generate and write one skill's dataset; returns its statistics."""
     import tasks
     from tasks import dataset
@@ -122,7 +127,7 @@ def generate_skill(skill: str, episodes: int, out: str = DEFAULT_OUT, seed: int 
     meta = {"name": env.name, "embodiment": env.embodiment.name, "seed": seed,
             "max_steps": env.max_episode_steps, "variation_keys": [v.key for v in env.variations],
             "embodiment_config": describe(env.embodiment), "action_noise": action_noise,
-            **stats}
+            "batch": batch, **stats}
     path = dataset.write(out, env.skill_id, arrays, lens, var, instr, meta)
     stats["path"] = str(path)
     stats["skill"] = env.skill_id
@@ -139,7 +144,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=800, help="successful episodes per skill")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"dataset root (default {DEFAULT_OUT})")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--batch", type=int, default=256, help="episodes per vmapped batch")
+    p.add_argument("--batch", type=int, default=DEFAULT_BATCH,
+                   help=f"episodes per vmapped batch (default {DEFAULT_BATCH}: as an evaluation, "
+                        "whose MJX programs it then shares)")
     p.add_argument("--action-noise", type=float, default=0.0, metavar="SIGMA",
                    help="DART noise injection: σ of the Gaussian added to the executed arm "
                         "commands (labels stay the expert's; default 0)")

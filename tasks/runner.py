@@ -205,8 +205,11 @@ def _batch_constraint(tree: Any, mesh: jax.sharding.Mesh | None) -> Any:
 # 2026-12-19 on S6 / S11 / S13: 1.4–2.4 s of compile, against 25–48 s for the whole rollout
 # compiled as one `while_loop` program as before). An episode that is done (or has run
 # `max_steps` steps) is held: `step` keeps its state and count, `act` records zeros for it.
-# Results equal those of the single-program rollout bit for bit (success, lengths, recorded
-# trajectories: the S6 / S11 / S13 agent rollouts and `tests/test_exported.py`).
+# For scripted policies the results equal the fused engine's (`rollout(engine="fused")`, one
+# `while_loop` program) bit for bit: success, lengths, recorded trajectories
+# (`tests/test_rollout_engine.py`). A learned policy's actions differ at rounding level, as XLA
+# compiles the policy differently inside a loop; contacts can amplify that (S6 / S11 / S13
+# oracle agents, 200 episodes each: the same successes and lengths in both engines).
 
 
 @functools.lru_cache(maxsize=64)

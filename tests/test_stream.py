@@ -234,20 +234,29 @@ def test_unknown_method_fails_before_any_work(toy, capsys):
 
 def test_demonstrations_are_reused_only_if_made_as_configured():
     data = train_mod.DataConfig(seed=0, action_noise=0.0)
-    meta = {"seed": 0}  # written before the action-noise option: the expert's own (σ = 0)
+    assert data.batch == 200
+    meta = {"seed": 0, "batch": 200}
     assert train_mod.demos_unfit(meta, 100, 100, data) is None
     assert train_mod.demos_unfit(meta, 100, 50, data) is None  # more than needed is fine
     assert "has 40 episodes" in train_mod.demos_unfit(meta, 40, 100, data)
     assert "seed 1" in train_mod.demos_unfit(meta, 100, 100, dataclasses.replace(data, seed=1))
     noisy = dataclasses.replace(data, action_noise=0.2)
-    assert "action noise 0.0), need 100 (seed 0, action noise 0.2)" in \
+    # Written before the action-noise option: the expert's own trajectories (σ = 0).
+    assert "action noise 0.0, batch 200), need 100 (seed 0, action noise 0.2, batch 200)" in \
         train_mod.demos_unfit(meta, 100, 100, noisy)
-    assert train_mod.demos_unfit({"seed": 0, "action_noise": 0.2}, 100, 100, noisy) is None
-    # The option at its default leaves the stream hash of earlier runs as it was (so they
-    # resume): these are the presets' hashes computed by the code before it (ec33468).
+    assert train_mod.demos_unfit({"seed": 0, "action_noise": 0.2, "batch": 200}, 100, 100,
+                                 noisy) is None
+    # Written before the batch was recorded: batches of 256, the default until then.
+    assert "batch 256), need 100" in train_mod.demos_unfit({"seed": 0}, 100, 100, data)
+    assert train_mod.demos_unfit({"seed": 0}, 100, 100,
+                                 dataclasses.replace(data, batch=256)) is None
+    # The presets' hashes: the action-noise option at its default left those of earlier runs
+    # as they were (ec33468); the generation batch's new default (256 → 200, 2026-12-19)
+    # changes the demonstrations, so the `demo` and `paper` hashes changed (`tiny` sets its
+    # own batch): a run made before cannot be resumed with other data.
     presets = train_mod.presets()
     assert {k: train_mod.stream_hash(v[1]) for k, v in presets.items()} == {
-        "demo": "7d8e0b24aa05457f", "paper": "08f24aed59805666", "tiny": "b248f1ca69fcba70"}
+        "demo": "1a53bfbc2d01d70f", "paper": "8d2f4db32aa1323f", "tiny": "b248f1ca69fcba70"}
     demo = presets["demo"][1]
     assert train_mod.stream_hash(dataclasses.replace(
         demo, data=dataclasses.replace(demo.data, action_noise=0.2))) != "7d8e0b24aa05457f"
