@@ -7,9 +7,12 @@ and per Cholesky of `tasks.mjx_patch`.
 `--cholesky unrolled` is the factor and solves `tasks.mjx_patch` used before 2026-12-18,
 written out over the matrix size in Python (kept here as a baseline); `loop` is the library's.
 
-A clean `make demo` compiles every program once (empty persistent cache): per skill the
+A clean `make demo` compiled every program once (empty persistent cache): per skill the
 scripted-expert rollout that records demonstrations and the agent's rollout (SR_gt, final
-evaluation). Each flag set runs in a fresh process with its own empty compilation cache; for
+evaluation). Both run on the fused engine (`rollout(engine="fused")`, one program per rollout,
+the engine of `reports/compile_flags.jsonl`); since 2026-12-19 the default step-wise engine
+shares a skill's MJX programs between the two (`benchmarks/rollout_engine.py`).
+Each flag set runs in a fresh process with its own empty compilation cache; for
 each program it times the first call (trace + compile + run) and the median of `--repeats`
 further calls (run only). Prints one JSON object per (flag set, skill) and a summary whose
 ratios are against the first flag set (the project's default flags), measured in the same run.
@@ -101,10 +104,10 @@ def _child(skills: list[str], episodes: int, repeats: int, cholesky: str) -> Non
         calls = {
             "expert_record": functools.partial(
                 runner.rollout, runner.scripted_policy(env), env, None, episodes, episodes=ep,
-                context=expert_ctx, record=True),
+                context=expert_ctx, record=True, engine="fused"),
             "agent": functools.partial(
                 runner.rollout, agent.make_agent(pc), env, None, episodes, episodes=ep,
-                params=params, context=agent_ctx),
+                params=params, context=agent_ctx, engine="fused"),
         }
         for name, call in calls.items():
             c0 = runtime.compile_clock()
