@@ -21,15 +21,14 @@ ratios are against the first flag set (the project's default flags), measured in
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
+
+import rollout_timing
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -80,7 +79,6 @@ def _child(skills: list[str], episodes: int, repeats: int, cholesky: str) -> Non
 
     runtime.configure(cache_dir=os.environ["SC_BENCH_CACHE"])
     import jax
-    import jax.numpy as jnp
 
     if cholesky == "unrolled":
         _install_unrolled()
@@ -88,7 +86,6 @@ def _child(skills: list[str], episodes: int, repeats: int, cholesky: str) -> Non
     import tasks
     from sc_jax import agent
     from sc_jax import policy as policy_lib
-    from tasks import runner
 
     pc = policy_lib.PRESETS["default"]
     params = agent.agent_params(policy_lib.init_params(jax.random.key(0), pc),
@@ -96,36 +93,10 @@ def _child(skills: list[str], episodes: int, repeats: int, cholesky: str) -> Non
     for sid in skills:
         env = tasks.make(sid)
         out = {"skill": sid}
-        ep = runner.sample_episodes(env, jax.random.key(2), episodes, split="train")
-        expert_ctx = {"variation": jnp.asarray(ep.variation),
-                      "mode": jnp.zeros(episodes, jnp.int32)}
-        agent_ctx = {"instruction": jax.random.normal(jax.random.key(3),
-                                                      (episodes, pc.text_dim))}
-        calls = {
-            "expert_record": functools.partial(
-                runner.rollout, runner.scripted_policy(env), env, None, episodes, episodes=ep,
-                context=expert_ctx, record=True, engine="fused"),
-            "agent": functools.partial(
-                runner.rollout, agent.make_agent(pc), env, None, episodes, episodes=ep,
-                params=params, context=agent_ctx, engine="fused"),
-        }
+        # The fused engine, which this benchmark was built for (module docstring).
+        calls = rollout_timing.skill_calls(env, pc, params, episodes, "fused")
         for name, call in calls.items():
-            c0 = runtime.compile_clock()
-            t0 = time.perf_counter()
-            res = call()
-            first = time.perf_counter() - t0
-            clock = runtime.compile_delta(c0)
-            runs = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                res = call()
-                runs.append(time.perf_counter() - t0)
-            run = statistics.median(runs)
-            out[name] = {"first_s": round(first, 2), "run_s": round(run, 3),
-                         "compile_s": round(first - run, 2),
-                         "trace_s": clock["trace_s"], "backend_s": clock["backend_s"],
-                         "success": float(res.success.mean()),
-                         "steps": int(res.length.sum())}
+            out[name], _ = rollout_timing.time_call(call, repeats)
         print(json.dumps(out), flush=True)
 
 

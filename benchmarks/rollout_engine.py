@@ -21,17 +21,15 @@ skill) and a summary whose ratios are against the fused engine.
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+import rollout_timing
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -43,12 +41,10 @@ def _child(skills: list[str], episodes: int, repeats: int, engine: str, out_dir:
 
     runtime.configure(cache_dir=os.environ["SC_BENCH_CACHE"])
     import jax
-    import jax.numpy as jnp
 
     import tasks
     from sc_jax import agent
     from sc_jax import policy as policy_lib
-    from tasks import runner
 
     pc = policy_lib.PRESETS["default"]
     params = agent.agent_params(policy_lib.init_params(jax.random.key(0), pc),
@@ -56,37 +52,10 @@ def _child(skills: list[str], episodes: int, repeats: int, engine: str, out_dir:
     for sid in skills:
         env = tasks.make(sid)
         out = {"skill": sid}
-        ep = runner.sample_episodes(env, jax.random.key(2), episodes, split="train")
-        expert_ctx = {"variation": jnp.asarray(ep.variation),
-                      "mode": jnp.zeros(episodes, jnp.int32)}
-        agent_ctx = {"instruction": jax.random.normal(jax.random.key(3),
-                                                      (episodes, pc.text_dim))}
-        calls = {
-            "expert_record": functools.partial(
-                runner.rollout, runner.scripted_policy(env), env, None, episodes, episodes=ep,
-                context=expert_ctx, record=True, engine=engine),
-            "agent": functools.partial(
-                runner.rollout, agent.make_agent(pc), env, None, episodes, episodes=ep,
-                params=params, context=agent_ctx, engine=engine),
-        }
+        calls = rollout_timing.skill_calls(env, pc, params, episodes, engine)
         arrays = {}
         for name, call in calls.items():
-            c0 = runtime.compile_clock()
-            t0 = time.perf_counter()
-            res = call()
-            first = time.perf_counter() - t0
-            clock = runtime.compile_delta(c0)
-            runs = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                res = call()
-                runs.append(time.perf_counter() - t0)
-            run = statistics.median(runs)
-            out[name] = {"first_s": round(first, 2), "run_s": round(run, 3),
-                         "compile_s": round(first - run, 2),
-                         "trace_s": clock["trace_s"], "backend_s": clock["backend_s"],
-                         "success": float(res.success.mean()),
-                         "steps": int(res.length.sum())}
+            out[name], res = rollout_timing.time_call(call, repeats)
             arrays[f"{name}/success"] = res.success
             arrays[f"{name}/length"] = res.length
             for k, v in jax.tree_util.tree_leaves_with_path(res.trajectory or {}):
