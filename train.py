@@ -55,9 +55,10 @@ class DataConfig:
     sim_episodes: int = 800  # per Franka (simulated) skill, as the paper
     real_episodes: int = 100  # per UR5 ("real-world") skill
     seed: int = 0
-    # Vmapped episodes per generation batch; the batch decides which episodes are drawn. 200 =
-    # the evaluation's episodes, so demonstrations and evaluations share each skill's MJX
-    # programs (`tasks.generate.DEFAULT_BATCH`; 256 until 2026-12-19).
+    # Vmapped episodes per generation batch. 200 = the evaluation's episodes, so demonstrations
+    # and evaluations share each skill's MJX programs (`tasks.generate.DEFAULT_BATCH`; 256 until
+    # 2026-12-19). The episodes drawn do not depend on it (the first 200 of a 256 batch are the
+    # same episodes), their recorded states do at rounding level (measured: ≤ 1.1e-5).
     batch: int = 200
     # DART noise injection (`tasks.generate`): σ of the Gaussian on the executed arm commands
     # while the labels stay the expert's; 0 records the expert's own trajectories.

@@ -17,7 +17,8 @@ import numpy as np
 DEFAULT_OUT = "data/demos"
 # Episodes per vmapped generation batch: the evaluation's episodes per skill (`train.py`'s
 # `episodes`, the oracle's), so that a skill's demonstrations and its evaluations run the same
-# MJX programs (`tasks.runner.rollout`) and it compiles once. 256 until 2026-12-19.
+# MJX programs (`tasks.runner.rollout`) and it compiles once. 256 until 2026-12-19: the same
+# episodes are drawn either way, recorded at other rounding (≤ 1.1e-5 measured).
 DEFAULT_BATCH = 200
 
 

@@ -252,8 +252,8 @@ def test_demonstrations_are_reused_only_if_made_as_configured():
                                  dataclasses.replace(data, batch=256)) is None
     # The presets' hashes: the action-noise option at its default left those of earlier runs
     # as they were (ec33468); the generation batch's new default (256 → 200, 2026-12-19)
-    # changes the demonstrations, so the `demo` and `paper` hashes changed (`tiny` sets its
-    # own batch): a run made before cannot be resumed with other data.
+    # changes the demonstrations' rounding, so the `demo` and `paper` hashes changed (`tiny`
+    # sets its own batch): a run made before is not resumed on other data.
     presets = train_mod.presets()
     assert {k: train_mod.stream_hash(v[1]) for k, v in presets.items()} == {
         "demo": "1a53bfbc2d01d70f", "paper": "8d2f4db32aa1323f", "tiny": "b248f1ca69fcba70"}
