@@ -78,18 +78,13 @@ def _child(skills: list[str], episodes: int, repeats: int, cholesky: str) -> Non
     from sc_jax import runtime
 
     runtime.configure(cache_dir=os.environ["SC_BENCH_CACHE"])
-    import jax
 
     if cholesky == "unrolled":
         _install_unrolled()
 
     import tasks
-    from sc_jax import agent
-    from sc_jax import policy as policy_lib
 
-    pc = policy_lib.PRESETS["default"]
-    params = agent.agent_params(policy_lib.init_params(jax.random.key(0), pc),
-                                policy_lib.init_adapters(jax.random.key(1), pc))
+    pc, params = rollout_timing.random_agent()
     for sid in skills:
         env = tasks.make(sid)
         out = {"skill": sid}

@@ -43,12 +43,8 @@ def _child(skills: list[str], episodes: int, repeats: int, engine: str, out_dir:
     import jax
 
     import tasks
-    from sc_jax import agent
-    from sc_jax import policy as policy_lib
 
-    pc = policy_lib.PRESETS["default"]
-    params = agent.agent_params(policy_lib.init_params(jax.random.key(0), pc),
-                                policy_lib.init_adapters(jax.random.key(1), pc))
+    pc, params = rollout_timing.random_agent()
     for sid in skills:
         env = tasks.make(sid)
         out = {"skill": sid}

@@ -10,6 +10,18 @@ import statistics
 import time
 
 
+def random_agent():
+    """`(PolicyConfig, agent params)`: the default architecture, randomly initialised."""
+    import jax
+
+    from sc_jax import agent
+    from sc_jax import policy as policy_lib
+
+    pc = policy_lib.PRESETS["default"]
+    return pc, agent.agent_params(policy_lib.init_params(jax.random.key(0), pc),
+                                  policy_lib.init_adapters(jax.random.key(1), pc))
+
+
 def skill_calls(env, pc, params, episodes: int, engine: str) -> dict:
     """`{"expert_record": call, "agent": call}`: the two rollouts of `env` on the same
     `episodes` training-phrasing episodes, with `tasks.runner.rollout`'s `engine`."""

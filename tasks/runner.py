@@ -643,15 +643,29 @@ def rollout(
     if engine == "fused":
         out = jax.device_get(_fused_program(skill, policy, max_steps, record, options)(
             model, params, context, keys, variation))
-        return RolloutResult(success=np.asarray(out["success"]), length=np.asarray(out["length"]),
-                             nan=np.asarray(out["nan"]), variation=episodes.variation,
-                             instruction=episodes.instruction, trajectory=out.get("trajectory"))
-    if engine != "steps":
+    elif engine == "steps":
+        out = _steps_rollout(skill, policy, mesh, model, params, context, keys, variation,
+                             max_steps, record, options)
+    else:
         raise ValueError(f"engine must be 'steps' or 'fused', not {engine!r}")
+    return RolloutResult(
+        success=np.asarray(out["success"]),
+        length=np.asarray(out["length"]),
+        nan=np.asarray(out["nan"]),
+        variation=episodes.variation,
+        instruction=episodes.instruction,
+        trajectory=out.get("trajectory"),
+    )
+
+
+def _steps_rollout(skill: SkillEnv, policy: Policy, mesh, model, params, context, keys,
+                   variation, max_steps: int, record: bool, options: tuple) -> dict:
+    """`rollout(engine="steps")` on placed arguments: `{success, nan, length[, trajectory]}`
+    on the host."""
     env_fns, pol_fns = _env_fns(skill, mesh), _policy_fns(skill, policy, record, mesh)
     horizon = jnp.asarray(max_steps, jnp.int32)
     if mesh is not None:
-        horizon = jax.device_put(horizon, rep)
+        horizon = jax.device_put(horizon, NamedSharding(mesh, P()))
     pol_id = None if policy.cache_id is None else f"{policy.cache_id}/record={record}"
 
     progs: dict[str, Callable] = {}  # found once: every step's arguments have the same shapes
@@ -689,7 +703,6 @@ def rollout(
                 break
     out = jax.device_get({"success": state.metrics["success"], "nan": state.metrics["nan"],
                           "length": t})
-    trajectory = None
     if record:
         steps = jax.device_get(recorded)
 
@@ -698,12 +711,5 @@ def rollout(
             pad = np.zeros((a.shape[0], max_steps - a.shape[1]) + a.shape[2:], a.dtype)
             return np.concatenate([a, pad], axis=1)
 
-        trajectory = jax.tree.map(stack, *steps)
-    return RolloutResult(
-        success=np.asarray(out["success"]),
-        length=np.asarray(out["length"]),
-        nan=np.asarray(out["nan"]),
-        variation=episodes.variation,
-        instruction=episodes.instruction,
-        trajectory=trajectory,
-    )
+        out["trajectory"] = jax.tree.map(stack, *steps)
+    return out
