@@ -292,8 +292,7 @@ def make_method(name: str, cfg: RunConfig, params, pc, encoder):
     if name == "skillscrafter":
         return SkillsCrafter(cfg.skillscrafter, pc, params, cfg.train, encoder,
                              progress=cfg.progress)
-    return SeqFT(pc, params, cfg.train, encoder, t_max=cfg.skillscrafter.t_max,
-                 progress=cfg.progress)
+    return SeqFT(pc, params, cfg.train, encoder, progress=cfg.progress)
 
 
 def stage_key(cfg: RunConfig, method: str, t: int):

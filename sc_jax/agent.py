@@ -15,8 +15,9 @@
 
 Chunk execution: every `replan_every` steps the policy predicts the next z actions and the
 agent executes the first `replan_every` of them (1 = receding horizon, z = the whole chunk
-open-loop). Both parameters and context are jit arguments of fixed shapes: a new skill's
-adapters or new instructions reuse the compiled rollout of the environment.
+open-loop); only those are decoded (`policy.apply(steps=replan_every)`). Both parameters and
+context are jit arguments of fixed shapes: a new skill's adapters or new instructions reuse the
+compiled rollout of the environment.
 """
 
 from __future__ import annotations
@@ -63,15 +64,18 @@ def make_agent(config: policy_lib.PolicyConfig, replan_every: int = 1) -> runner
 
     def init(params, context, state):
         # `step = replan_every` forces a forward pass at the first step.
-        return {"chunk": jnp.zeros((config.chunk, policy_lib.ACTION_DIM)),
+        return {"chunk": jnp.zeros((replan_every, policy_lib.ACTION_DIM)),
                 "step": jnp.asarray(replan_every, jnp.int32)}
 
     def apply(params, context, carry, state, key):
         adapters, gates = resolve(params, context)
 
         def plan(_):
+            # Only the `replan_every` steps that will be executed are decoded (the action head
+            # of the other queries would be discarded).
             logits, _ = policy_lib.apply(params["base"], adapters, gates, state.obs,
-                                         context["instruction"], config=config)
+                                         context["instruction"], config=config,
+                                         steps=replan_every)
             return policy_lib.decode_logits(logits, config.decode)
 
         replan = carry["step"] >= replan_every

@@ -55,8 +55,10 @@ def evaluate_method(method, config: policy_lib.PolicyConfig, episodes: int, seed
         out[sid] = {"success": k / episodes, "successes": k, "episodes": episodes,
                     "ci95": [lo, hi], "nan": float(res.nan.mean()),
                     "mean_length": float(res.length.mean()),
-                    "weights_mean": np.asarray(ctx["weights"]).mean(0).tolist(),
-                    "top_skill": np.asarray(ctx["skill"]).tolist(),
+                    # Routing methods only (Seq-FT's one adapter has no weights).
+                    "weights_mean": (np.asarray(ctx["weights"]).mean(0).tolist()
+                                     if "weights" in ctx else None),
+                    "top_skill": np.asarray(ctx["skill"]).tolist() if "skill" in ctx else None,
                     "seconds": round(time.perf_counter() - t0, 2),
                     "compile": runtime.compile_delta(c0)}
         bar.set_postfix(skill=sid, success=f"{k / episodes:.2f}")

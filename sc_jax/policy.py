@@ -197,7 +197,11 @@ class Block(nn.Module):
     config: PolicyConfig
 
     @nn.compact
-    def __call__(self, x, valid, adapter, gate):
+    def __call__(self, x, valid, adapter, gate, keep: tuple[int, int] | None = None):
+        """`keep = (start, n)`: only tokens `start … start + n − 1` of each sample leave the layer
+        (`[B·n, d]`): every token is still attended to (keys and values), but queries, the
+        output map and the MLP run on the kept tokens only. The last layer keeps the action
+        queries, the only tokens the heads read: the same outputs for less work."""
         c = self.config
         b, t = valid.shape
         d, h = c.d_model, c.num_heads
@@ -205,12 +209,19 @@ class Block(nn.Module):
         get = (lambda n: None) if adapter is None else adapter.__getitem__
         g = jnp.repeat(gate, t)  # [B·T]: each sample's layer gate on each of its tokens
         y = nn.LayerNorm(epsilon=c.layer_norm_eps, name="ln_attn")(x)
-        q, k, v = (AdaptedDense(d, s, name=n)(y, get(n), g).reshape(b, t, h, d // h)
-                   for n in ("q", "k", "v"))
+        k, v = (AdaptedDense(d, s, name=n)(y, get(n), g).reshape(b, t, h, d // h)
+                for n in ("k", "v"))
+        tq = t
+        if keep is not None:
+            start, tq = keep
+            x = x.reshape(b, t, d)[:, start:start + tq].reshape(b * tq, d)
+            y = y.reshape(b, t, d)[:, start:start + tq].reshape(b * tq, d)
+            g = jnp.repeat(gate, tq)
+        q = AdaptedDense(d, s, name="q")(y, get("q"), g).reshape(b, tq, h, d // h)
         logits = jnp.einsum("bqhc,bkhc->bhqk", q, k) / math.sqrt(d // h)
         logits = jnp.where(valid[:, None, None, :] > 0, logits, jnp.finfo(logits.dtype).min)
         att = jnp.einsum("bhqk,bkhc->bqhc", jax.nn.softmax(logits, axis=-1), v)
-        x = x + AdaptedDense(d, s, name="o")(att.reshape(b * t, d), get("o"), g)
+        x = x + AdaptedDense(d, s, name="o")(att.reshape(b * tq, d), get("o"), g)
         y = nn.LayerNorm(epsilon=c.layer_norm_eps, name="ln_mlp")(x)
         y = nn.gelu(AdaptedDense(c.mlp_dim, s, name="mlp_in")(y, get("mlp_in"), g))
         return x + AdaptedDense(d, s, name="mlp_out")(y, get("mlp_out"), g)
@@ -222,8 +233,10 @@ class PolicyNet(nn.Module):
     config: PolicyConfig
 
     @nn.compact
-    def __call__(self, proprio, objects, mask, instruction, adapters, gates, gate_noise, gate_key):
+    def __call__(self, proprio, objects, mask, instruction, adapters, gates, gate_noise, gate_key,
+                 steps=None):
         c = self.config
+        steps = c.chunk if steps is None else steps
         b, n_obj = objects.shape[:2]
         queries = self.param("action_queries", nn.initializers.normal(0.02), (c.chunk, c.d_model))
         # The sentence embedding is a unit vector in R^384 whose skill- and colour-specific part
@@ -252,12 +265,17 @@ class PolicyNet(nn.Module):
         keys = None if gate_key is None else jax.random.split(gate_key, c.num_layers)
         for l in range(c.num_layers):
             xs = x.reshape(b, t, c.d_model)
-            em = jnp.sum(xs * valid[..., None], axis=1) / jnp.sum(valid, axis=1, keepdims=True)
+            # The masked token sum as a contraction: XLA:CPU (jax 0.10) ran the same sum as a
+            # multiply-and-reduce over the token axis ~30× slower (2.4 vs 0.07 ms for 200 samples,
+            # 14 tokens, d = 64), ~9 ms of each closed-loop step's forward pass.
+            em = jnp.einsum("btd,bt->bd", xs, valid) / jnp.sum(valid, axis=1, keepdims=True)
             means.append(em)
             g = _layer_gate(gates, l, em, gate_noise, None if keys is None else keys[l])
             gate_values.append(g)
-            x = Block(c, name=f"layer_{l}")(x, valid, None if adapters is None else adapters[l], g)
-        out = x.reshape(b, t, c.d_model)[:, -c.chunk:].reshape(b * c.chunk, c.d_model)
+            last = l == c.num_layers - 1
+            x = Block(c, name=f"layer_{l}")(x, valid, None if adapters is None else adapters[l], g,
+                                            keep=(t - c.chunk, steps) if last else None)
+        out = x  # [B·steps, d]: the first `steps` action queries after the last layer
         out = nn.LayerNorm(epsilon=c.layer_norm_eps, name="ln_out")(out)
         # The action head is adapted too (`adapt_head`), by the last layer's dict under the
         # last layer's gate. Departure from SPEC §2 (attention and MLP maps only), measured:
@@ -265,13 +283,13 @@ class PolicyNet(nn.Module):
         # loss 2.96 where fine-tuning every weight reached 2.02; oracle success 0%); a rank-8
         # LoRA on the head as well reached 2.41 after 4 epochs, fine-tuning all 2.37.
         head = None if adapters is None else adapters[-1].get(HEAD)
-        g_head = jnp.repeat(gate_values[-1], c.chunk) if head is not None else None
+        g_head = jnp.repeat(gate_values[-1], steps) if head is not None else None
         logits = AdaptedDense(ACTION_DIM * c.num_bins, c.lora_scale, name="action_head")(
             out, head, g_head)
         trace = nn.Dense(3, name="trace_head")(out)
         aux = {"gates": jnp.stack(gate_values, axis=-1), "hidden_means": jnp.stack(means, axis=1),
-               "trace": trace.reshape(b, c.chunk, 3)}
-        return logits.reshape(b, c.chunk, ACTION_DIM, c.num_bins), aux
+               "trace": trace.reshape(b, steps, 3)}
+        return logits.reshape(b, steps, ACTION_DIM, c.num_bins), aux
 
 
 def _layer_gate(gates: Gates, l: int, em: jax.Array, noise: bool, key) -> jax.Array:
@@ -302,10 +320,12 @@ def apply(
     config: PolicyConfig,
     gate_noise: bool = False,
     gate_key: jax.Array | None = None,
+    steps: int | None = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Forward pass of one sample, or of a batch (a leading `[B]` axis on obs and instruction).
 
-    One sample gives `logits [chunk, 5, num_bins]`, a batch `[B, chunk, 5, num_bins]`. A batch
+    One sample gives `logits [chunk, 5, num_bins]`, a batch `[B, chunk, 5, num_bins]`
+    (`steps` instead of `chunk` when given). A batch
     is computed natively (2-D matmuls, see `Block`): train with batches, not `vmap` of the
     one-sample call; the closed-loop agent vmaps the one-sample call (forward only).
 
@@ -324,6 +344,10 @@ def apply(
       gate_noise: Gumbel noise in the gates (training); False is the deterministic gate.
       gate_key: PRNG key of the noise (needed when `gate_noise` and `gates` is `GateNets`);
         one key serves a whole batch: noise is drawn per sample and layer.
+      steps: predict only the first `steps` of the z action steps (default: all z). The
+        closed-loop agent asks for the steps it executes (1 with a receding horizon): the
+        other queries still take part in attention, their heads are not computed. The
+        outputs of the steps kept are those of the full call up to rounding.
 
     Returns:
       logits and `aux`: `gates [(B,) L]` (the values used — straight-through under noise, the
@@ -336,6 +360,8 @@ def apply(
     chex.assert_shape([obs["proprio"], obs["objects"], obs["mask"], instruction],
                       [lead + spec["proprio"], lead + spec["objects"], lead + spec["mask"],
                        lead + (config.text_dim,)])
+    if steps is not None and not 1 <= steps <= config.chunk:
+        raise ValueError(f"steps must be in 1..{config.chunk} (the chunk z), got {steps}")
     if adapters is not None and len(adapters) != config.num_layers:
         raise ValueError(f"adapters has {len(adapters)} layers, the policy {config.num_layers}")
     if isinstance(gates, GateNets):
@@ -350,7 +376,7 @@ def apply(
         instruction = instruction[None]
     logits, aux = PolicyNet(config).apply(
         {"params": params}, obs["proprio"], obs["objects"], obs["mask"], instruction,
-        adapters, gates, gate_noise, gate_key if gate_noise else None)
+        adapters, gates, gate_noise, gate_key if gate_noise else None, steps)
     if single:
         logits, aux = logits[0], jax.tree.map(lambda x: x[0], aux)
     return logits, aux

@@ -586,6 +586,7 @@ def rollout(
     record: bool = False,
     compiler_options: dict[str, Any] | None = None,
     engine: str = "steps",
+    fast_reset: bool = True,
 ) -> RolloutResult:
     """Run `num_episodes` episodes of `skill` under `policy`, vmapped, for `max_steps` steps.
 
@@ -618,6 +619,12 @@ def rollout(
         `benchmarks/rollout_engine.py`). Scripted policies give the same numbers bit for bit
         in both; a learned policy's actions differ at rounding level (XLA compiles it
         differently inside the loop), which contacts can amplify.
+      fast_reset: (`"steps"` engine) compile the skill's `reset` program with `FAST_COMPILE`
+        whatever `compiler_options` say: it runs once per rollout. Measured 2026-12-20 (S6 / S13,
+        200 episodes): backend compile 12.7 / 11.8 s → 4.3 / 3.6 s, run 7 / 9 ms → 18 / 22 ms;
+        the initial states agree with the default level's to rounding (at most 8.4e-6), not
+        bit for bit. False compiles it as the other programs (`tests/test_rollout_engine.py`
+        compares the engines bit for bit with it).
     """
     if max_steps < 1:
         raise ValueError(f"max_steps must be at least 1, got {max_steps}")
@@ -644,8 +651,10 @@ def rollout(
         out = jax.device_get(_fused_program(skill, policy, max_steps, record, options)(
             model, params, context, keys, variation))
     elif engine == "steps":
+        reset_options = (tuple(sorted({**dict(options), **FAST_COMPILE}.items()))
+                         if fast_reset else options)
         out = _steps_rollout(skill, policy, mesh, model, params, context, keys, variation,
-                             max_steps, record, options)
+                             max_steps, record, options, reset_options)
     else:
         raise ValueError(f"engine must be 'steps' or 'fused', not {engine!r}")
     return RolloutResult(
@@ -659,7 +668,8 @@ def rollout(
 
 
 def _steps_rollout(skill: SkillEnv, policy: Policy, mesh, model, params, context, keys,
-                   variation, max_steps: int, record: bool, options: tuple) -> dict:
+                   variation, max_steps: int, record: bool, options: tuple,
+                   reset_options: tuple) -> dict:
     """`rollout(engine="steps")` on placed arguments: `{success, nan, length[, trajectory]}`
     on the host."""
     env_fns, pol_fns = _env_fns(skill, mesh), _policy_fns(skill, policy, record, mesh)
@@ -673,10 +683,11 @@ def _steps_rollout(skill: SkillEnv, policy: Policy, mesh, model, params, context
     def run(name, fns, cache_id, *call, donate=()):
         prog = progs.get(name)
         if prog is None:
+            opts = reset_options if name == "reset" else options
             if cache_id is not None:
-                prog = _exported(skill, f"{name}/{cache_id}", fns[name], call, options, donate)
+                prog = _exported(skill, f"{name}/{cache_id}", fns[name], call, opts, donate)
             if prog is None:
-                prog = _jitted(fns[name], options, donate)
+                prog = _jitted(fns[name], opts, donate)
             progs[name] = prog
         return prog(*call)
 

@@ -102,6 +102,78 @@ def test_gate_nets_read_the_hidden_mean_entering_each_layer(setup):
     np.testing.assert_allclose(em[0], tok.mean(0), rtol=1e-5, atol=1e-6)
 
 
+def _np_forward(params, adapters, gates, obs, emb, cfg):
+    """The policy's forward pass for one sample in float64 NumPy, from the architecture as
+    documented (every token through every layer; `policy.py` prunes the last layer)."""
+    p = jax.tree.map(lambda x: np.asarray(x, np.float64), params)
+    ad = jax.tree.map(lambda x: np.asarray(x, np.float64), adapters)
+    s, eps = cfg.lora_scale, cfg.layer_norm_eps
+
+    def ln(x, q=None):
+        y = (x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, keepdims=True) + eps)
+        return y if q is None else y * q["scale"] + q["bias"]
+
+    def dense(x, q, lora=None, g=1.0):
+        out = x @ q["kernel"] + q["bias"]
+        if lora is not None:
+            out = out + s * g * (x @ lora.A.T) @ lora.B.T
+        return out
+
+    gelu = lambda x: 0.5 * x * (1 + np.tanh(np.sqrt(2 / np.pi) * (x + 0.044715 * x ** 3)))  # noqa: E731
+    e = ln(np.asarray(emb, np.float64))
+    m = np.asarray(obs["mask"], np.float64)
+    x = np.concatenate([dense(e, p["embed_instruction"])[None],
+                        dense(np.asarray(obs["proprio"], np.float64), p["embed_proprio"])[None],
+                        dense(np.asarray(obs["objects"], np.float64), p["embed_object"])
+                        * (1 + dense(e, p["condition_object"])),
+                        p["action_queries"]])
+    valid = np.concatenate([np.ones(2), m, np.ones(cfg.chunk)])
+    h, dh = cfg.num_heads, cfg.d_model // cfg.num_heads
+    for l in range(cfg.num_layers):
+        q_l, a_l, g = p[f"layer_{l}"], ad[l], float(gates[l])
+        y = ln(x, q_l["ln_attn"])
+        q, k, v = (dense(y, q_l[n], a_l[n], g).reshape(-1, h, dh) for n in ("q", "k", "v"))
+        att = np.einsum("qhc,khc->hqk", q, k) / np.sqrt(dh)
+        att = np.where(valid[None, None] > 0, att, -np.inf)
+        att = np.exp(att - att.max(-1, keepdims=True))
+        att = att / att.sum(-1, keepdims=True)
+        x = x + dense(np.einsum("hqk,khc->qhc", att, v).reshape(len(x), -1), q_l["o"], a_l["o"], g)
+        y = gelu(dense(ln(x, q_l["ln_mlp"]), q_l["mlp_in"], a_l["mlp_in"], g))
+        x = x + dense(y, q_l["mlp_out"], a_l["mlp_out"], g)
+    out = ln(x[-cfg.chunk:], p["ln_out"])
+    logits = dense(out, p["action_head"], ad[-1].get(P.HEAD), float(gates[-1]))
+    return logits.reshape(cfg.chunk, 5, cfg.num_bins), dense(out, p["trace_head"])
+
+
+@pytest.mark.parametrize("n_valid", [3, 8])
+def test_forward_matches_a_numpy_float64_reference(setup, n_valid):
+    params, _, emb = setup
+    obs = _obs(jax.random.key(9), n_valid)
+    ad = _random_adapters(jax.random.key(10), CFG)
+    gates = jnp.array([1.0, 0.0])  # layer 1 skips its adapter
+    logits, aux = P.apply(params, ad, gates, obs, emb, config=CFG)
+    ref_logits, ref_trace = _np_forward(params, ad, gates, obs, emb, CFG)
+    np.testing.assert_allclose(logits, ref_logits, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(aux["trace"], ref_trace, rtol=1e-4, atol=1e-4)
+    # The reference is not trivially close: without the adapters it is far off.
+    assert np.abs(P.apply(params, None, None, obs, emb, config=CFG)[0] - ref_logits).max() > 1e-2
+
+
+def test_steps_predicts_the_first_action_steps_only(setup):
+    params, obs, emb = setup
+    ad = _random_adapters(jax.random.key(11), CFG)
+    full, aux = P.apply(params, ad, None, obs, emb, config=CFG)
+    for k in range(1, CFG.chunk + 1):
+        part, aux_k = P.apply(params, ad, None, obs, emb, config=CFG, steps=k)
+        assert part.shape == (k, 5, CFG.num_bins) and aux_k["trace"].shape == (k, 3)
+        np.testing.assert_allclose(part, full[:k], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(aux_k["trace"], aux["trace"][:k], rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(aux_k["hidden_means"], aux["hidden_means"])
+    for bad in (0, CFG.chunk + 1):
+        with pytest.raises(ValueError, match="steps"):
+            P.apply(params, ad, None, obs, emb, config=CFG, steps=bad)
+
+
 def test_noisy_gates_need_a_key_and_are_straight_through(setup):
     params, obs, emb = setup
     ad = _random_adapters(jax.random.key(4), CFG)

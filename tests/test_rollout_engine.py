@@ -39,7 +39,7 @@ def setup():
 def _both(env, ep, policy, context, params=None, record=True, options=None):
     return [runner.rollout(policy, env, None, N, HORIZON, episodes=ep, params=params,
                            context=context, record=record, engine=engine,
-                           compiler_options=options)
+                           compiler_options=options, fast_reset=False)
             for engine in ("fused", "steps")]
 
 
@@ -78,6 +78,19 @@ def test_expert_zero_and_random_per_episode(setup):
     a, b = _both(env, ep, runner.scripted_policy(env), ctx, options=runner.FAST_COMPILE)
     _assert_same(a, b)
     assert (a.length < HORIZON).any() and (a.length == HORIZON).any(), a.length
+
+
+def test_fast_reset_starts_from_the_same_states_to_rounding(setup):
+    """The default step-wise rollout compiles `reset` at XLA level 0 (`fast_reset`): the
+    initial observations agree with the default level's to float32 rounding."""
+    env, ep = setup
+    ctx = {"variation": jnp.asarray(ep.variation), "mode": jnp.zeros(N, jnp.int32)}
+    fast, full = (runner.rollout(runner.scripted_policy(env), env, None, N, 4, episodes=ep,
+                                 context=ctx, record=True, fast_reset=f) for f in (True, False))
+    for k in ("proprio", "objects"):
+        a, b = fast.trajectory["obs"][k][:, 0], full.trajectory["obs"][k][:, 0]
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-5, err_msg=k)
+        assert np.abs(a).max() > 0.1  # real states, not zeros
 
 
 def test_unknown_engine_and_empty_horizon_are_refused(setup):

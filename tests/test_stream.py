@@ -47,7 +47,8 @@ def toy(tmp_path_factory, tiny_base):
         res, ctx = real(env, method, key, num_episodes, **kw)
         EVALUATIONS.append({"method": method.name, "skill": env.skill_id,
                             "upto": kw.get("upto"), "key": np.asarray(jax.random.key_data(key)),
-                            "weights": np.asarray(ctx["weights"]), "success": res.success,
+                            "weights": np.asarray(ctx.get("weights", ())),  # Seq-FT: none
+                            "success": res.success,
                             "length": res.length})
         return res, ctx
 

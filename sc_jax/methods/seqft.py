@@ -30,9 +30,8 @@ class SeqFT:
     name = "seqft"
 
     def __init__(self, pc: policy_lib.PolicyConfig, base_params: Any,
-                 train: training.TrainConfig, encoder: TextEncoder, t_max: int = 16, *,
-                 progress: bool = True):
-        self.pc, self.train_cfg, self.encoder, self.t_max = pc, train, encoder, t_max
+                 train: training.TrainConfig, encoder: TextEncoder, *, progress: bool = True):
+        self.pc, self.train_cfg, self.encoder = pc, train, encoder
         self.progress = progress  # per-epoch progress bars while learning
         self.base = base_params
         self.kb = knowledge.KnowledgeBase(knowledge.tree_hash(base_params), self.describe())
@@ -71,20 +70,17 @@ class SeqFT:
     def agent_params(self) -> dict:
         if self.adapters is None:
             raise ValueError("no stage learned yet")
-        ad = base.pad_stack([self.adapters], self.t_max, base.zero_adapters(self.pc))
-        gates = base.pad_stack([base.constant_gates(self.pc)], self.t_max,
-                               base.constant_gates(self.pc))
-        return {"base": self.base, "adapters": ad, "gates": gates}
+        # The one adapter as it is, every layer injecting (g = 1, as in training). Until
+        # 2026-12-20 it was padded to SkillsCrafter's 16-skill stack with one-hot weights, so
+        # both methods ran one compiled agent program; a rank-128 mixture costs the closed-loop
+        # step ~2× the matmuls of one rank-8 adapter, more than the program's compile saved.
+        return {"base": self.base, "adapters": self.adapters, "gates": None}
 
     def episode_context(self, env: SkillEnv, episodes: runner.Episodes,
                         upto: int | None = None) -> dict:
-        n = len(episodes.instruction)
         instr = base.instruction_embeddings(self.encoder, env.embodiment.name,
                                             episodes.instruction)
-        w = np.zeros((n, self.t_max), np.float32)
-        w[:, 0] = 1.0
-        return {"instruction": jnp.asarray(instr), "weights": jnp.asarray(w),
-                "skill": jnp.zeros((n,), jnp.int32)}
+        return {"instruction": jnp.asarray(instr)}
 
     def save(self, directory: str | Path) -> Path:
         return self.kb.save(directory)
