@@ -1,6 +1,6 @@
 """Learn the skill stream S1…S16 in order, then evaluate all 18 skills task-id-free.
 
-    python train.py demo                      # the README default (40–95 min, 2 cores, cold cache)
+    python train.py demo                      # the README default (28–95 min, 2 cores, cold cache)
     python train.py paper                     # sized as the paper (800 / 100 demos per skill)
     python train.py demo --resume             # continue a killed run at its next stage
     python train.py demo --methods skillscrafter --skillscrafter.no-ggm True --run runs/no_ggm
@@ -115,7 +115,7 @@ def presets() -> dict:
                                      out="runs/base_tiny",
                                      policy=POLICY_PRESETS["tiny"]))
     return {
-        "demo": ("The README default: the whole job, 40–95 min on 2 cores, cold cache.", demo),
+        "demo": ("The README default: the whole job, 28–95 min on 2 cores, cold cache.", demo),
         "paper": ("Sized as the paper: 800 demos per simulated skill, 100 per UR5 skill.", paper),
         "tiny": ("A two-skill smoke run (tests, CI).", tiny),
     }

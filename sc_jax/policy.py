@@ -496,16 +496,24 @@ def num_params(tree: Any) -> int:
 
 
 def flops_per_sample(config: PolicyConfig, rank: int | None = None) -> int:
-    """Matmul FLOPs (2 per multiply-add) of one forward pass; rank adds the LoRA maps."""
+    """Matmul FLOPs (2 per multiply-add) of one forward pass (all z action steps); rank adds
+    the LoRA maps. The last layer computes keys and values of every token, the rest for the
+    action queries only (`Block(keep=...)`)."""
     c, t = config, config.num_tokens
-    d, m = c.d_model, c.mlp_dim
+    d = c.d_model
     o = obs_lib.spec()
     # instruction token and the object modulation (two text maps), proprio, object slots
     embed = 2 * (2 * c.text_dim * d + o["proprio"][0] * d + o["objects"][0] * o["objects"][1] * d)
-    layer = 2 * t * (4 * d * d + 2 * d * m) + 2 * 2 * t * t * d
-    if rank:
-        layer += 2 * t * rank * sum(i + j for i, j in c.adapted_shapes().values())
+    shapes = c.adapted_shapes()
+
+    def layer(tq):  # tq of the t tokens leave the layer (the last keeps the z action queries)
+        n = {"k": t, "v": t, "q": tq, "o": tq, "mlp_in": tq, "mlp_out": tq}
+        f = sum(2 * n[k] * i * j for k, (i, j) in shapes.items()) + 2 * 2 * tq * t * d
+        if rank:
+            f += sum(2 * n[k] * rank * (i + j) for k, (i, j) in shapes.items())
+        return f
+
     head = 2 * c.chunk * d * (ACTION_DIM * c.num_bins + 3)
     if rank and c.adapt_head:
         head += 2 * c.chunk * rank * sum(c.head_shape)
-    return embed + c.num_layers * layer + head
+    return embed + (c.num_layers - 1) * layer(t) + layer(c.chunk) + head

@@ -381,8 +381,13 @@ def test_flops_count_matches_a_hand_count_for_tiny():
     # text (token + object modulation), proprio (11), object slots (56)
     embed = 2 * (2 * 384 * d + 11 * d + 8 * 56 * d)
     layer = 2 * t * (4 * d * d + 2 * d * m) + 4 * t * t * d
+    # the last layer: keys and values of the 14 tokens, the rest for the 4 action queries
+    last = 2 * t * 2 * d * d + 2 * 4 * (2 * d * d + 2 * d * m) + 4 * 4 * t * d
     head = 2 * 4 * d * (5 * 32 + 3)
-    assert P.flops_per_sample(CFG) == embed + 2 * layer + head
+    assert P.flops_per_sample(CFG) == embed + layer + last + head
+    lora = 2 * 8 * (t * 2 * 2 * d + 4 * 2 * 2 * d + 4 * 2 * (d + m))  # rank 8, last layer
+    assert P.flops_per_sample(CFG, 8) - P.flops_per_sample(CFG) == (
+        2 * 8 * t * (4 * 2 * d + 2 * (d + m)) + lora + 2 * 4 * 8 * (d + 5 * 32))
 
 
 # ----- the closed-loop agent (without MJX: a stand-in state with `obs`) ----------------------
