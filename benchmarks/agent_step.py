@@ -109,22 +109,24 @@ def main() -> int:
         print(f"error: {a.baseline} is not a checkout of this repository", file=sys.stderr)
         return 2
     rows: dict[tuple, dict[str, list]] = {}
-    cache = tempfile.mkdtemp(prefix="agent_step_cache")  # shared: compiles are not timed
-    for r in range(a.rounds):
-        for which, code in codes.items():
-            cmd = [sys.executable, __file__, "--run", str(run), "--baseline", a.baseline,
-                   "--skills", *a.skills, "--methods", *a.methods,
-                   "--episodes", str(a.episodes), "--child", code]
-            out = subprocess.run(cmd, capture_output=True, text=True,
-                                 env={**os.environ, "SC_BENCH_CACHE": cache})
-            if out.returncode:
-                print(out.stderr[-3000:], file=sys.stderr)
-                return 1
-            for line in out.stdout.splitlines():
-                rec = json.loads(line)
-                print(json.dumps({"round": r, "code": which, **{k: v for k, v in rec.items()
-                                                                 if k != "lengths"}}), flush=True)
-                rows.setdefault((rec["method"], rec["skill"]), {}).setdefault(which, []).append(rec)
+    with tempfile.TemporaryDirectory(prefix="agent_step_cache") as cache:  # compiles: untimed
+        for r in range(a.rounds):
+            for which, code in codes.items():
+                cmd = [sys.executable, __file__, "--run", str(run), "--baseline", a.baseline,
+                       "--skills", *a.skills, "--methods", *a.methods,
+                       "--episodes", str(a.episodes), "--child", code]
+                out = subprocess.run(cmd, capture_output=True, text=True,
+                                     env={**os.environ, "SC_BENCH_CACHE": cache})
+                if out.returncode:
+                    print(out.stderr[-3000:], file=sys.stderr)
+                    return 1
+                for line in out.stdout.splitlines():
+                    rec = json.loads(line)
+                    print(json.dumps({"round": r, "code": which,
+                                      **{k: v for k, v in rec.items() if k != "lengths"}}),
+                          flush=True)
+                    rows.setdefault((rec["method"], rec["skill"]), {}).setdefault(
+                        which, []).append(rec)
     summary = []
     for (name, sid), by in rows.items():
         cur, bas = by["current"], by["baseline"]

@@ -325,9 +325,9 @@ def apply(
     """Forward pass of one sample, or of a batch (a leading `[B]` axis on obs and instruction).
 
     One sample gives `logits [chunk, 5, num_bins]`, a batch `[B, chunk, 5, num_bins]`
-    (`steps` instead of `chunk` when given). A batch
-    is computed natively (2-D matmuls, see `Block`): train with batches, not `vmap` of the
-    one-sample call; the closed-loop agent vmaps the one-sample call (forward only).
+    (`steps` instead of `chunk` when given). A batch is computed natively (2-D matmuls, see
+    `Block`): train with batches, not `vmap` of the one-sample call; the closed-loop agent
+    vmaps the one-sample call (forward only).
 
     Args:
       params: base parameters (`init_params`).
