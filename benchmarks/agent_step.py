@@ -35,7 +35,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _child(code: str, run: str, skills: list[str], methods: list[str], episodes: int) -> None:
     sys.path.insert(0, code)
-    os.chdir(Path(run).resolve().parents[1])  # the run's base and text cache are relative
     from sc_jax import runtime
 
     runtime.configure(cache_dir=os.environ["SC_BENCH_CACHE"])
@@ -45,6 +44,7 @@ def _child(code: str, run: str, skills: list[str], methods: list[str], episodes:
     import train
     from sc_jax.evaluation import episode_key
     from sc_jax.methods import base
+    from sc_jax.pretrain import load_base
     from sc_jax.text import TextEncoder
     from tasks import runner
 
@@ -65,13 +65,15 @@ def _child(code: str, run: str, skills: list[str], methods: list[str], episodes:
 
     runner._jitted = timed  # noqa: SLF001
     runner._exported = lambda *a, **k: None  # noqa: SLF001 - plain jit, its own cache only
-    stored = json.loads((Path(run) / "progress.json").read_text())["config"]
-    cfg = train.config_from_dict(stored)
-    params, pc = train.ensure_base(cfg, lambda *a, **k: None)
+    run_dir = Path(run).resolve()
+    cfg, _ = train.load_run(run_dir)
+    # The run's base and text cache are relative to the directory it was trained from.
+    os.chdir(run_dir.parents[len(Path(cfg.run).parts) - 1])
+    params, pc, _ = load_base(cfg.pretrain.out, cfg.pretrain.policy)  # as evaluate.py loads
     encoder = TextEncoder(cache_path=cfg.text_cache)
     for name in methods:
         method = train.make_method(name, cfg, params, pc, encoder)
-        method.load(Path(run) / name / "kb")
+        method.load(run_dir / name / "kb")
         for sid in skills:
             env = tasks.make(sid)
             base.evaluate(env, method, episode_key(cfg.seed, sid), episodes, config=pc)

@@ -275,8 +275,8 @@ class PolicyNet(nn.Module):
             last = l == c.num_layers - 1
             x = Block(c, name=f"layer_{l}")(x, valid, None if adapters is None else adapters[l], g,
                                             keep=(t - c.chunk, steps) if last else None)
-        out = x  # [B·steps, d]: the first `steps` action queries after the last layer
-        out = nn.LayerNorm(epsilon=c.layer_norm_eps, name="ln_out")(out)
+        # x: [B·steps, d], the first `steps` action queries after the last layer
+        out = nn.LayerNorm(epsilon=c.layer_norm_eps, name="ln_out")(x)
         # The action head is adapted too (`adapt_head`), by the last layer's dict under the
         # last layer's gate. Departure from SPEC §2 (attention and MLP maps only), measured:
         # with the head frozen a rank-8 LoRA on the primitives' base could not fit S1 (training

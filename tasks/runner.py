@@ -680,10 +680,9 @@ def _steps_rollout(skill: SkillEnv, policy: Policy, mesh, model, params, context
 
     progs: dict[str, Callable] = {}  # found once: every step's arguments have the same shapes
 
-    def run(name, fns, cache_id, *call, donate=()):
+    def run(name, fns, cache_id, *call, donate=(), opts=options):
         prog = progs.get(name)
         if prog is None:
-            opts = reset_options if name == "reset" else options
             if cache_id is not None:
                 prog = _exported(skill, f"{name}/{cache_id}", fns[name], call, opts, donate)
             if prog is None:
@@ -692,7 +691,7 @@ def _steps_rollout(skill: SkillEnv, policy: Policy, mesh, model, params, context
         return prog(*call)
 
     with _first_call_lock(skill.skill_id, _jitted(pol_fns["act"], options), (params, context)):
-        state, k, t = run("reset", env_fns, "env", model, keys, variation)
+        state, k, t = run("reset", env_fns, "env", model, keys, variation, opts=reset_options)
         seen = (lambda s: s.replace(data=None, info={})) if policy.obs_only else (lambda s: s)
         carry = run("init", pol_fns, pol_id, params, context, seen(state))
         recorded = []
