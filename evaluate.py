@@ -45,7 +45,8 @@ FINAL = "final_eval.json"  # <run>/<method>/: the last final evaluation and what
 
 def final_record(run: Path, name: str, method, pc, *, episodes: int, seed: int,
                  skills: tuple[str, ...], replan_every: int, progress: bool = True,
-                 reuse: bool = False, store: bool = True) -> dict:
+                 reuse: bool = False, store: bool = True,
+                 entries: dict[str, dict] | None = None) -> dict:
     """`sc_jax.evaluation.evaluate_method` of `method` (loaded from `<run>/<name>/kb`), as
     `{"final": per-skill results, "provenance": machine and code commit it ran on}`.
 
@@ -53,7 +54,8 @@ def final_record(run: Path, name: str, method, pc, *, episodes: int, seed: int,
     from (knowledge-base version, episodes, seed, skills, chunk execution); `reuse` returns
     that stored result instead of evaluating again when all of those match (train.py: a
     method's process evaluates its knowledge base as soon as its stream ends, and the report
-    is written once every method is done).
+    is written once every method is done). `entries`: skills already measured for this
+    knowledge base (`evaluation.evaluate_method`'s `reuse`; train.py's last stage).
     """
     from sc_jax import evaluation, knowledge
 
@@ -70,7 +72,8 @@ def final_record(run: Path, name: str, method, pc, *, episodes: int, seed: int,
             # (Stored before provenance was recorded: None, not this process's.)
             return {"final": stored["final"], "provenance": stored.get("provenance")}
     final = evaluation.evaluate_method(method, pc, episodes, seed, skills=skills,
-                                       replan_every=replan_every, progress=progress)
+                                       replan_every=replan_every, progress=progress,
+                                       reuse=entries)
     rec = {"final": final, "provenance": runtime.provenance()}
     if store:
         import train as train_mod

@@ -308,6 +308,7 @@ def run_stream(cfg: RunConfig, name: str, method, demos: dict, pc, encoder, run:
                progress: dict, log: Log) -> dict:
     """Learn the stream with one method, resuming after its last finished stage."""
     import tasks
+    from sc_jax import evaluation
     from sc_jax.evaluation import episode_key
     from sc_jax.methods import base
 
@@ -327,26 +328,38 @@ def run_stream(cfg: RunConfig, name: str, method, demos: dict, pc, encoder, run:
         method.load(mdir / "kb")
         print(f"[{name}] resuming after stage {len(done)} ({done[-1]['skill']})",
               file=sys.stderr)
+    shapes = base.stream_shapes(demos[s] for s in cfg.stream)  # one compiled epoch
     for t, sid in enumerate(cfg.stream):
         if t < len(done):
             continue
         env = tasks.make(sid)
         t0, c0 = time.perf_counter(), runtime.compile_clock()
-        data = base.stage_data(env, demos[sid], encoder, pc)
+        data = base.stage_data(env, demos[sid], encoder, pc, **shapes)
         metrics = method.learn(t, data, stage_key(cfg, name, t))
         train_s, c1 = time.perf_counter() - t0, runtime.compile_clock()
-        res, _ = base.evaluate(env, method, episode_key(cfg.seed, sid), cfg.episodes,
-                               config=pc, replan_every=cfg.replan_every, upto=t + 1)
+        last = t == len(cfg.stream) - 1
+        # After the last stage the policy is the final one: its SR_gt and open-world entries
+        # are also the final evaluation's (same episodes, routing over every skill), which
+        # `_final_evaluation` then reuses instead of running them again.
+        finals = {}
+        res, ctx = base.evaluate(env, method, episode_key(cfg.seed, sid), cfg.episodes,
+                                 config=pc, replan_every=cfg.replan_every, upto=t + 1)
+        if last:
+            finals[sid] = evaluation.skill_record(res, ctx, time.perf_counter() - t0 - train_s,
+                                                  runtime.compile_delta(c1))
         rec = {"stage": t, "skill": sid, "sr_gt": float(res.success.mean()),
                "train": metrics.get("train", {}), "train_seconds": round(train_s, 1)}
-        if cfg.open_world_every and ((t + 1) % cfg.open_world_every == 0
-                                     or t == len(cfg.stream) - 1):
+        if cfg.open_world_every and ((t + 1) % cfg.open_world_every == 0 or last):
             rec["open_world"] = {}
-            for ow in ("S17", "S18"):
+            for ow in evaluation.OPEN_WORLD:
                 ow_env = tasks.make(ow)
-                r, _ = base.evaluate(ow_env, method, episode_key(cfg.seed, ow), cfg.episodes,
-                                     config=pc, replan_every=cfg.replan_every)
+                t_ow, c_ow = time.perf_counter(), runtime.compile_clock()
+                r, ctx = base.evaluate(ow_env, method, episode_key(cfg.seed, ow), cfg.episodes,
+                                       config=pc, replan_every=cfg.replan_every)
                 rec["open_world"][ow] = float(r.success.mean())
+                if last:
+                    finals[ow] = evaluation.skill_record(r, ctx, time.perf_counter() - t_ow,
+                                                         runtime.compile_delta(c_ow))
         if cfg.success_matrix:
             row = {}
             for s in cfg.stream[: t + 1]:
@@ -357,6 +370,10 @@ def run_stream(cfg: RunConfig, name: str, method, demos: dict, pc, encoder, run:
             rec["matrix_row"] = row
         path = method.save(mdir / "kb")
         rec["kb_version"] = path.name
+        if finals:
+            rec["final_entries"] = {"provenance": runtime.provenance(),
+                                    "entries": {k: {**v, "from_stage": t}
+                                                for k, v in finals.items()}}
         rec["seconds"] = round(time.perf_counter() - t0, 1)
         # Of those seconds, JAX's tracing, lowering and compiling (or cache loading), for the
         # training and for the evaluations (`sc_jax.runtime.compile_clock`).
@@ -483,6 +500,23 @@ def train(cfg: RunConfig) -> int:
     return 0
 
 
+def last_stage_entries(cfg: RunConfig, run: Path, name: str) -> dict[str, dict] | None:
+    """The final evaluation's entries that `name`'s last stage already measured (its skill's
+    SR_gt, S17 and S18), if they are of the knowledge base now saved and were computed by
+    this code on this machine; else None."""
+    from sc_jax import knowledge
+
+    stages = json.loads((run / "progress.json").read_text())["methods"].get(
+        name, {}).get("stages", [])
+    if len(stages) != len(cfg.stream) or "final_entries" not in stages[-1]:
+        return None
+    last, kb = stages[-1], run / name / "kb"
+    if ((kb / knowledge.LATEST).read_text().strip() != last["kb_version"]
+            or last["final_entries"]["provenance"] != runtime.provenance()):
+        return None
+    return last["final_entries"]["entries"]
+
+
 def _final_evaluation(cfg: RunConfig, name: str, params, pc, encoder, run: Path) -> None:
     """Evaluate `name`'s final knowledge base now (stored for the report, `evaluate.py`).
 
@@ -495,7 +529,8 @@ def _final_evaluation(cfg: RunConfig, name: str, params, pc, encoder, run: Path)
     final = evaluate.final_record(
         run, name, method, pc, episodes=cfg.episodes, seed=cfg.seed,
         skills=tuple(cfg.eval_skills or evaluation.SKILL_ORDER),
-        replan_every=cfg.replan_every, progress=cfg.progress, reuse=True)["final"]
+        replan_every=cfg.replan_every, progress=cfg.progress, reuse=True,
+        entries=last_stage_entries(cfg, run, name))["final"]
     print(f"[{name}] final evaluation: mean success "
           f"{sum(r['success'] for r in final.values()) / len(final):.3f} over {len(final)} "
           "skills", file=sys.stderr, flush=True)

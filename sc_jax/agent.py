@@ -23,6 +23,7 @@ compiled rollout of the environment.
 from __future__ import annotations
 
 import functools
+import math
 from typing import Any
 
 import jax
@@ -52,15 +53,28 @@ def resolve(params: dict, context: dict) -> tuple[Any, policy_lib.Gates]:
 
 
 @functools.cache
-def make_agent(config: policy_lib.PolicyConfig, replan_every: int = 1) -> runner.Policy:
+def make_agent(config: policy_lib.PolicyConfig, replan_every: int = 1,
+               ensemble: float | None = None) -> runner.Policy:
     """The policy as a `tasks.runner.Policy` (cached: one object, one compile per skill).
 
     Args:
       config: the policy architecture.
       replan_every: steps between forward passes, in 1 … `config.chunk`.
+      ensemble: None, or temporal ensembling (ACT, Zhao et al. 2023) with this decay m:
+        a forward pass at every step (`replan_every` must be 1), and the executed action is
+        the weighted mean of the predictions for the current step from the last z chunks,
+        the prediction made j steps ago weighted ∝ exp(m·j) (ACT's exp(−m·i) with i = 0 the
+        oldest); m = 0 is the plain mean, m < 0 favours the newest.
     """
     if not 1 <= replan_every <= config.chunk:
         raise ValueError(f"replan_every must be in 1..{config.chunk}, got {replan_every}")
+    if ensemble is not None:
+        if replan_every != 1:
+            raise ValueError(f"temporal ensembling predicts at every step: replan_every must "
+                             f"be 1, got {replan_every}")
+        if not math.isfinite(ensemble):
+            raise ValueError(f"ensemble decay must be finite, got {ensemble}")
+        return _ensemble_agent(config, float(ensemble))
 
     def init(params, context, state):
         # `step = replan_every` forces a forward pass at the first step.
@@ -92,6 +106,30 @@ def make_agent(config: policy_lib.PolicyConfig, replan_every: int = 1) -> runner
         return chunk[step], {"chunk": chunk, "step": step + 1}
 
     return runner.Policy(init, apply, f"agent/{config!r}/{replan_every}", obs_only=True)
+
+
+def _ensemble_agent(config: policy_lib.PolicyConfig, decay: float) -> runner.Policy:
+    """`make_agent(config, 1, ensemble=decay)`: see there."""
+    z = config.chunk
+    age = jnp.arange(z)
+
+    def init(params, context, state):
+        # buf[j]: the chunk predicted j steps ago (its row j is its prediction for now).
+        return {"buf": jnp.zeros((z, z, policy_lib.ACTION_DIM)),
+                "count": jnp.asarray(0, jnp.int32)}
+
+    def apply(params, context, carry, state, key):
+        adapters, gates = resolve(params, context)
+        logits, _ = policy_lib.apply(params["base"], adapters, gates, state.obs,
+                                     context["instruction"], config=config)
+        chunk = policy_lib.decode_logits(logits, config.decode)
+        buf = jnp.concatenate([chunk[None], carry["buf"][:-1]], axis=0)
+        count = jnp.minimum(carry["count"] + 1, z)  # chunks predicted so far, this one too
+        w = jnp.where(age < count, jnp.exp(decay * age), 0.0)
+        action = jnp.einsum("j,ja->a", w, buf[age, age]) / jnp.sum(w)
+        return action, {"buf": buf, "count": count}
+
+    return runner.Policy(init, apply, f"agent/{config!r}/ensemble{decay!r}", obs_only=True)
 
 
 def instruction_context(encoder: text_lib.TextEncoder, embodiment: str):

@@ -33,35 +33,53 @@ def episode_key(seed: int, skill: str) -> jax.Array:
     return jax.random.fold_in(jax.random.key(seed), int(skill[1:]))
 
 
+def skill_record(res, ctx: dict, seconds: float, compile_clock: dict) -> dict:
+    """One skill's entry of `evaluate_method` from its rollout (`base.evaluate`'s result and
+    context), the seconds it took and its `runtime.compile_delta`."""
+    episodes = len(res.success)
+    k = int(res.success.sum())
+    lo, hi = M.wilson_interval(k, episodes)
+    return {"success": k / episodes, "successes": k, "episodes": episodes,
+            "ci95": [lo, hi], "nan": float(res.nan.mean()),
+            "mean_length": float(res.length.mean()),
+            # Routing methods only (Seq-FT's one adapter has no weights).
+            "weights_mean": (np.asarray(ctx["weights"]).mean(0).tolist()
+                             if "weights" in ctx else None),
+            "top_skill": np.asarray(ctx["skill"]).tolist() if "skill" in ctx else None,
+            "seconds": round(seconds, 2), "compile": compile_clock}
+
+
 def evaluate_method(method, config: policy_lib.PolicyConfig, episodes: int, seed: int, *,
                     skills: tuple[str, ...] = SKILL_ORDER, replan_every: int = 1,
-                    progress: bool = True) -> dict[str, dict]:
-    """Success of every skill (held-out phrasings), routing weights and timing per skill."""
+                    progress: bool = True,
+                    reuse: dict[str, dict] | None = None) -> dict[str, dict]:
+    """Success of every skill (held-out phrasings), routing weights and timing per skill.
+
+    `reuse`: entries (`skill_record`) already measured for this policy, these episodes and
+    these settings, taken as they are instead of evaluated again. train.py passes the last
+    stage's SR_gt and open-world entries, which are the same measurement
+    (`tests/test_stream.py`); they carry `"from_stage"`, and their time counts as the
+    stage's, not the final evaluation's.
+    """
     from tqdm import tqdm
 
     import tasks
 
     out = {}
+    reuse = reuse or {}
     bar = tqdm(skills, desc=f"evaluate {method.name}", unit="skill", disable=not progress,
                leave=False)
     for sid in bar:
+        if sid in reuse:
+            out[sid] = reuse[sid]
+            continue
         env = tasks.make(sid)
         t0, c0 = time.perf_counter(), runtime.compile_clock()
         key = episode_key(seed, sid)
         res, ctx = base.evaluate(env, method, key, episodes, config=config,
                                  replan_every=replan_every, split="test")
-        k = int(res.success.sum())
-        lo, hi = M.wilson_interval(k, episodes)
-        out[sid] = {"success": k / episodes, "successes": k, "episodes": episodes,
-                    "ci95": [lo, hi], "nan": float(res.nan.mean()),
-                    "mean_length": float(res.length.mean()),
-                    # Routing methods only (Seq-FT's one adapter has no weights).
-                    "weights_mean": (np.asarray(ctx["weights"]).mean(0).tolist()
-                                     if "weights" in ctx else None),
-                    "top_skill": np.asarray(ctx["skill"]).tolist() if "skill" in ctx else None,
-                    "seconds": round(time.perf_counter() - t0, 2),
-                    "compile": runtime.compile_delta(c0)}
-        bar.set_postfix(skill=sid, success=f"{k / episodes:.2f}")
+        out[sid] = skill_record(res, ctx, time.perf_counter() - t0, runtime.compile_delta(c0))
+        bar.set_postfix(skill=sid, success=f"{out[sid]['success']:.2f}")
         released = runtime.relieve_map_pressure(where=f"after evaluating {sid}")
         if released:
             out[sid]["released_compiled"] = released
@@ -167,7 +185,7 @@ def time_account(r: dict) -> dict | None:
             programs += part["programs"]
             hits += part["cache_hits"]
     for f in final:
-        if "compile" in f:
+        if "compile" in f and "from_stage" not in f:  # a reused stage entry: counted there
             add("final_eval", f["seconds"], f["compile"])
             programs += f["compile"]["programs"]
             hits += f["compile"]["cache_hits"]

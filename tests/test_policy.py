@@ -418,6 +418,32 @@ def test_agent_executes_chunks_with_the_chosen_replanning(setup):
         agent.make_agent(CFG, CFG.chunk + 1)
 
 
+def test_agent_temporal_ensembling_is_the_weighted_mean_of_overlapping_predictions(setup):
+    from sc_jax import agent
+
+    params, _, emb = setup
+    z = CFG.chunk
+    obs = [_obs(jax.random.key(50 + i)) for i in range(z + 3)]
+    ap = agent.agent_params(params, _random_adapters(jax.random.key(6), CFG))
+    ctx = {"instruction": emb}
+    plans = [np.asarray(P.decode_logits(P.apply(params, ap["adapters"], None, o, emb,
+                                                config=CFG)[0], CFG.decode)) for o in obs]
+    for m in (0.0, -0.5, 0.7):
+        pol = agent.make_agent(CFG, 1, ensemble=m)
+        carry = pol.init(ap, ctx, _State(obs[0]))
+        for t in range(len(obs)):
+            a, carry = pol.apply(ap, ctx, carry, _State(obs[t]), jax.random.key(0))
+            # By hand: the chunk planned j steps ago predicted step t in its row j.
+            ages = range(min(t, z - 1) + 1)
+            w = np.array([np.exp(m * j) for j in ages])
+            want = sum(wj * plans[t - j][j] for wj, j in zip(w, ages, strict=True)) / w.sum()
+            np.testing.assert_allclose(a, want, atol=1e-5)
+    with pytest.raises(ValueError, match="replan_every must be 1"):
+        agent.make_agent(CFG, 2, ensemble=0.0)
+    with pytest.raises(ValueError, match="finite"):
+        agent.make_agent(CFG, 1, ensemble=float("nan"))
+
+
 def test_agent_context_selects_mixture_weights_and_top1_gates(setup):
     from sc_jax import agent
 

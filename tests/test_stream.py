@@ -113,19 +113,47 @@ def test_toy_stream_runs_end_to_end(toy):
         train_mod.load_run(run / "missing")
 
 
-def test_last_sr_gt_is_the_final_evaluation_of_the_same_policy(toy):
-    """After the last stage nothing changes, so its skill's SR_gt and final ASR must be the same
+def test_the_final_evaluation_reuses_the_last_stage_which_is_the_same_measurement(toy):
+    """After the last stage nothing changes, so its skill's SR_gt and final ASR are one
     measurement: the same episodes (`evaluation.episode_key`), the same routing weights and the
     same per-episode outcomes. (Earlier sessions drew SR_gt from another key and without the
-    top floor, which made FR swing on measurement noise.)"""
-    last = STREAM[-1]
+    top floor, which made FR swing on measurement noise.) train.py therefore takes the last
+    stage's entry into the final evaluation instead of running it again; a fresh evaluation of
+    the saved knowledge base must give that entry."""
+    import evaluate
+    from sc_jax.text import TextEncoder
+
+    cfg, _ = toy
+    run = Path(cfg.run)
+    last, first = STREAM[-1], STREAM[0]
+    results = json.loads((run / "results.json").read_text())
+    params, pc = train_mod.ensure_base(cfg, lambda *a, **k: None)
     for name in ("skillscrafter", "seqft"):
-        calls = [c for c in EVALUATIONS if c["method"] == name and c["skill"] == last]
-        sr_gt = [c for c in calls if c["upto"] == len(STREAM)]
-        assert len(sr_gt) == 1 and calls[-1]["upto"] is None  # the final evaluation is last
-        a, b = sr_gt[0], calls[-1]
-        for field in ("key", "weights", "success", "length"):
-            np.testing.assert_array_equal(a[field], b[field], err_msg=f"{name} {field}")
+        calls = [c for c in EVALUATIONS if c["method"] == name]
+        # The last skill ran for its SR_gt and the success matrix's last row only; the first
+        # skill also in the final evaluation (its key, no `upto`).
+        assert [c["upto"] for c in calls if c["skill"] == last] == [len(STREAM), None]
+        assert [c["upto"] for c in calls if c["skill"] == first] == [1, None, None, None]
+        final = results[name]["final"]
+        assert final[last]["from_stage"] == len(STREAM) - 1 and "from_stage" not in final[first]
+        sr_gt = [c for c in calls if c["skill"] == last and c["upto"] == len(STREAM)][0]
+        assert final[last]["successes"] == int(sr_gt["success"].sum())
+        method = train_mod.make_method(name, cfg, params, pc,
+                                       TextEncoder(cache_path=cfg.text_cache))
+        method.load(run / name / "kb")
+        fresh = evaluate.final_record(run, name, method, pc, episodes=cfg.episodes,
+                                      seed=cfg.seed, skills=(last,),
+                                      replan_every=cfg.replan_every, progress=False,
+                                      store=False)["final"][last]
+        for field in ("successes", "mean_length", "nan", "weights_mean", "top_skill"):
+            assert fresh[field] == final[last][field], f"{name} {field}"
+        if name == "skillscrafter":
+            np.testing.assert_array_equal(np.asarray(fresh["weights_mean"]),
+                                          sr_gt["weights"].mean(0))
+    # Stage entries are reused only for the knowledge base they measured, by the same code.
+    assert train_mod.last_stage_entries(cfg, run, "seqft") is not None
+    assert train_mod.last_stage_entries(dataclasses.replace(cfg, stream=STREAM + ("S2",)),
+                                        run, "seqft") is None
 
 
 def test_evaluate_with_top_routing_writes_aside(toy, monkeypatch):
@@ -188,6 +216,15 @@ def test_two_processes_give_the_numbers_of_one(toy):
             x, y = ({k: v for k, v in r.items() if k not in drop} for r in (x, y))
             x["train"].pop("seconds", None)
             y["train"].pop("seconds", None)
+            # The last stage's entries for the final evaluation: the same but for their time.
+            ex, ey = (r.pop("final_entries", {}).get("entries") for r in (x, y))
+            assert (ex is None) == (ey is None) == (x["stage"] != len(STREAM) - 1)
+            if ex is not None:
+                assert ex.keys() == ey.keys()
+                for sid in ex:
+                    ex[sid].pop("seconds"), ey[sid].pop("seconds")
+                    ex[sid].pop("compile"), ey[sid].pop("compile")
+                assert ex == ey, name
             assert x == y, name
         fa = _kb_arrays(Path(cfg.run) / name / "kb")
         fb = _kb_arrays(Path(par.run) / name / "kb")

@@ -75,7 +75,7 @@ def test_host_samples_and_padding():
         T.to_device(host, capacity=4)
 
 
-def _tiny_data(capacity=64, n=40, seed=0):
+def _tiny_data(capacity=64, n=40, seed=0, table_rows=16):
     """n synthetic samples whose target chunk is a function of the instruction only."""
     rng = np.random.default_rng(seed)
     ids = rng.integers(0, 4, n).astype(np.int32)
@@ -91,7 +91,7 @@ def _tiny_data(capacity=64, n=40, seed=0):
         "trace": np.zeros((n, CFG.chunk, 3), np.float32),
         "trace_valid": np.ones((n, CFG.chunk), np.float32),
     }
-    return T.to_device(host, capacity=capacity, table_rows=16)
+    return T.to_device(host, capacity=capacity, table_rows=table_rows)
 
 
 @pytest.mark.parametrize("sigma", [0.0, 2.0])
@@ -176,6 +176,44 @@ def test_training_is_deterministic_for_a_seed_and_shards_match_one_device():
     sgd = optax.sgd(0.1)
     chex.assert_trees_all_close(run(T.host_mesh(), sgd)[0], run(None, sgd)[0], rtol=1e-4,
                                 atol=1e-5)
+
+
+def test_a_larger_padding_trains_exactly_the_same():
+    """What `sc_jax.methods.base.stream_shapes` relies on: the same samples padded to a larger
+    capacity and instruction table give the same minibatches and the same trained adapters,
+    bit for bit (the shuffle's key per row comes from its index, and the steps past the real
+    samples are skipped)."""
+    u = np.asarray(jax.random.uniform(jax.random.key(7), (256,)))
+    np.testing.assert_array_equal(np.asarray(jax.random.uniform(jax.random.key(7), (64,))),
+                                  u[:64])  # partitionable threefry: a prefix of the longer draw
+    params = P.init_params(jax.random.key(0), CFG)
+    opt = optax.adam(3e-3)
+    epoch = T.make_train_epoch(T.bc_loss(CFG, train="adapters"), opt, 8, mesh=T.host_mesh())
+    out = []
+    for capacity, rows in ((64, 16), (256, 32)):
+        state = T.init_state(P.init_adapters(jax.random.key(1), CFG), opt)
+        state, hist = T.fit(epoch, state, params, _tiny_data(capacity, table_rows=rows),
+                            jax.random.key(2), 3, progress=False)
+        out.append((jax.tree.map(np.asarray, state.trainable), [h["loss"] for h in hist],
+                    int(state.step)))
+    (a, la, sa), (b, lb, sb) = out
+    assert sa == sb == 3 * 5  # 40 samples, batch 8: five real steps per epoch either way
+    assert la == lb
+    chex.assert_trees_all_equal(a, b)
+
+
+def test_stream_shapes_are_the_largest_buckets_of_the_skills():
+    from sc_jax.methods import base
+
+    small = _demos((3, 5))  # 8 steps, 2 distinct instructions
+    big = _demos((700, 700, 100))  # 1500 steps
+    big.instruction[:] = [f"say {i}" for i in range(3)]
+    many = _demos((2,) * 20)  # 40 steps, 20 distinct instructions
+    many.instruction[:] = [f"word {i}" for i in range(20)]
+    assert base.stream_shapes([small]) == {"capacity": 1024, "table_rows": 16}
+    assert base.stream_shapes(iter([small, big, many])) == {"capacity": 2048, "table_rows": 32}
+    with pytest.raises(ValueError, match="at least one"):
+        base.stream_shapes([])
 
 
 def test_padding_does_not_change_the_evaluated_loss():

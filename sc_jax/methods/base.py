@@ -18,6 +18,7 @@ serves SkillsCrafter, its ablations, Seq-FT, the base model and the oracle alike
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -52,15 +53,35 @@ class StageData:
     num_demos: int
 
 
+def stream_shapes(demos: Iterable[Any]) -> dict[str, int]:
+    """One sample-set shape for every skill of a stream: `stage_data`'s `capacity` and
+    `table_rows` (the largest `training.bucket` of the skills' sample and instruction counts).
+
+    With one shape, each stage reuses the first stage's compiled epoch. With a shape per skill,
+    the demo stream compiled it five times (sample buckets 2048–8192, instruction tables of 16
+    and 32 rows): ~12 s each for SkillsCrafter, ~6 s for Seq-FT. Training is unchanged by the
+    padding: the epoch's shuffle draws each row's key from its index (JAX's partitionable
+    threefry), so the real samples come in the same order, and the steps past them are
+    skipped (`tests/test_training.py`).
+    """
+    demos = list(demos)
+    if not demos:
+        raise ValueError("stream_shapes needs at least one skill's demonstrations")
+    return {"capacity": max(training.bucket(d.num_steps) for d in demos),
+            "table_rows": max(training.bucket(len(set(training.instruction_texts(d))), 16)
+                              for d in demos)}
+
+
 def stage_data(env: SkillEnv, demos, encoder: TextEncoder, config: policy_lib.PolicyConfig,
-               capacity: int | None = None) -> StageData:
-    """`StageData` of a skill from its demonstrations (`tasks.dataset.Demos`)."""
+               capacity: int | None = None, table_rows: int | None = None) -> StageData:
+    """`StageData` of a skill from its demonstrations (`tasks.dataset.Demos`); `capacity` and
+    `table_rows` pad its sample set (default: its own buckets; a stream: `stream_shapes`)."""
     host = training.host_samples([demos], encoder, config.chunk)
     starts = demos.episode_start
     initial = {k: v[starts] for k, v in demos.obs().items()}
     return StageData(
         skill_id=env.skill_id, name=env.name, embodiment=env.embodiment.name,
-        samples=training.to_device(host, capacity),
+        samples=training.to_device(host, capacity, table_rows),
         phrasings=[p for v in env.variations for p in v.train],
         initial_obs=initial, num_demos=demos.num_episodes)
 

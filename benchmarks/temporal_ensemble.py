@@ -1,0 +1,115 @@
+"""Executing the policy's action chunks: receding horizon against temporal ensembling (ACT).
+
+    python benchmarks/temporal_ensemble.py --skills S3 S5 S13 --modes rh 0 -0.5 -1
+    python benchmarks/temporal_ensemble.py --out runs/oracle_demo_c --out-json r.json
+
+The policy predicts z = 4 action steps per forward pass. The agent's default
+(`sc_jax.agent.make_agent(config, 1)`, `OracleConfig.replan_every = 1`) is a receding horizon:
+plan at every step and execute only the first action of the chunk (`rh`). Temporal ensembling
+(Zhao et al. 2023, ACT) also plans at every step, but executes the weighted mean of all the
+predictions made for the current step by the last z chunks. The chunk made j steps ago is
+weighted ∝ exp(m·j) (`make_agent(config, 1, ensemble=m)`; m = 0 is the plain mean, m < 0
+favours the newest).
+
+Each mode is evaluated on the same cached per-skill oracle LoRA (`Oracle.adapter`, trained at
+the `demo` preset's data size and optimisation in `--out`) and the oracle's 200 held-out-phrasing
+episodes of each seed. Only the execution of the chunks differs between the modes. Prints one
+JSON line per (skill, seed, mode), then a summary JSON object with each mode's mean and its
+mean difference to `rh` over the skills (`--out-json` also writes the rows).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _mode(text: str) -> float | None:
+    if text == "rh":
+        return None
+    try:
+        m = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a mode is 'rh' or a decay m, not {text!r}") from None
+    if not math.isfinite(m):
+        raise argparse.ArgumentTypeError(f"the decay must be finite, not {text!r}")
+    return m
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--skills", nargs="+", default=["S3", "S5", "S13"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
+    ap.add_argument("--modes", nargs="+", type=_mode, default=[None, 0.0, -0.5],
+                    help="'rh' (receding horizon) or an ensembling decay m")
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--out", default="runs/oracle_demo", help="the oracle's cache directory")
+    ap.add_argument("--out-json", default=None, help="also write the summary and rows here")
+    args = ap.parse_args()
+    if args.episodes < 1:
+        ap.error("--episodes must be positive")
+
+    from sc_jax import runtime
+
+    runtime.configure()
+    import numpy as np
+
+    import tasks
+    import train
+    from sc_jax import agent
+    from sc_jax.oracle import Oracle, config_for, episode_key
+    from tasks import runner
+
+    cfg, _ = train.prepare_inputs("demo", args.skills)
+    o = Oracle(config_for(cfg.data, cfg.train, base=cfg.pretrain.out, out=args.out,
+                          episodes=args.episodes, progress=False))
+    name = lambda m: "rh" if m is None else m  # noqa: E731
+
+    rows = []
+    for skill in args.skills:
+        env = tasks.make(skill)
+        for seed in args.seeds:
+            adapters, _ = o.adapter(skill, seed)
+            key = episode_key(seed, skill)
+            eps = runner.sample_episodes(env, key, args.episodes, "test")
+            ctx = o.context(env, eps)
+            for m in args.modes:
+                pol = agent.make_agent(o.policy, 1, ensemble=m)
+                t0 = time.time()
+                res = runner.rollout(pol, env, key, args.episodes, episodes=eps,
+                                     params=agent.agent_params(o.params, adapters), context=ctx)
+                row = {"skill": skill, "seed": seed, "mode": name(m),
+                       "success": float(np.mean(res.success)),
+                       "mean_length": float(np.mean(res.length)),
+                       "seconds": round(time.time() - t0, 1)}
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+        runtime.relieve_map_pressure(where=f"after {skill}")
+
+    def mean(mode, rh=False):
+        per = [r["success"] - (next(q["success"] for q in rows if q["mode"] == "rh"
+                                    and q["skill"] == r["skill"] and q["seed"] == r["seed"])
+                               if rh else 0.0)
+               for r in rows if r["mode"] == mode]
+        return float(np.mean(per))
+
+    modes = [name(m) for m in args.modes]
+    summary = {"skills": args.skills, "seeds": args.seeds, "episodes": args.episodes,
+               "mean_success": {str(m): mean(m) for m in modes},
+               "mean_minus_rh": ({str(m): mean(m, rh=True) for m in modes}
+                                 if "rh" in modes else None),
+               "machine": runtime.machine(), "code": runtime.code_version()}
+    print(json.dumps(summary))
+    if args.out_json:
+        Path(args.out_json).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
