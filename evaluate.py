@@ -5,6 +5,7 @@
     python evaluate.py --compare runs/a runs/b     # several evaluated runs in one table
     python evaluate.py runs/demo --routing top --skills S17 S18   # TOP at inference only
     python evaluate.py runs/demo --embed bare     # route without the embodiment mask
+    python evaluate.py runs/demo --route "open the drawer" --embodiment franka   # SkSI routing
 
 Every skill runs `--episodes` vmapped episodes (≥ 200 by default; the paper uses 25) with the
 held-out instruction phrasings; the agent sees only the instruction and the observation.
@@ -21,6 +22,11 @@ the inference-time aggregation, which is what S17/S18 depend on.) `--embed
 template|bare|bare+embodiment` likewise re-routes with other routing embeddings
 (`SkillsCrafterConfig.embed`) at inference only; its results go to `<run>/eval_embed_<embed>/`
 (`eval_<routing>_embed_<embed>/` with both).
+
+`--route TEXT … --embodiment franka|ur5` evaluates nothing: it prints how SkillsCrafter's
+knowledge base routes those free-text instructions (the similarity to every learned skill,
+the weights, the skill whose gates act; `--routing`/`--embed` apply), against what the learned
+skills' own held-out phrasings reach, and flags an instruction no learned skill matches.
 """
 
 from __future__ import annotations
@@ -172,6 +178,73 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
     return results
 
 
+def route_run(run: str | Path, texts: list[str], embodiment: str, *,
+              routing: str | None = None, embed: str | None = None) -> tuple[dict, str]:
+    """SkillsCrafter's routing of free-text instructions on a run's final knowledge base
+    (`SkillsCrafter.explain_routing`) and its markdown."""
+    runtime.configure()
+    import dataclasses
+
+    import train as train_mod
+    from sc_jax.pretrain import load_base
+    from sc_jax.text import TextEncoder, check_instruction
+
+    texts = [check_instruction(t) for t in texts]  # before loading anything
+    if not texts:
+        raise ValueError("give at least one instruction to route")
+    run = Path(run)
+    cfg, state = train_mod.load_run(run)
+    if "skillscrafter" not in state["methods"]:
+        raise ValueError(f"{run} has no SkillsCrafter knowledge base to route with; it has "
+                         f"{sorted(state['methods'])}")
+    sk = cfg.skillscrafter
+    if routing is not None:
+        if routing not in ROUTINGS:
+            raise ValueError(f"routing must be one of {ROUTINGS}, not {routing!r}")
+        sk = dataclasses.replace(sk, top=True) if routing == "top" else \
+            dataclasses.replace(sk, top=False, weights=routing)
+    if embed is not None:
+        if embed not in EMBED_MODES:
+            raise ValueError(f"embed must be one of {EMBED_MODES}, not {embed!r}")
+        sk = dataclasses.replace(sk, embed=embed)
+    cfg = dataclasses.replace(cfg, skillscrafter=sk)
+    params, pc, _ = load_base(cfg.pretrain.out, cfg.pretrain.policy)
+    method = train_mod.make_method("skillscrafter", cfg, params, pc,
+                                   TextEncoder(cache_path=cfg.text_cache))
+    method.load(run / "skillscrafter" / "kb")
+    out = method.explain_routing(list(texts), embodiment)
+    ref = out["reference"]
+    lines = [f"Routing over the {len(out['skills'])} learned skills of "
+             f"{run / 'skillscrafter'} (rule `{out['rule']}`, embed `{out['embed']}`), for a "
+             f"{embodiment} robot. The learned skills' own held-out phrasings "
+             f"({ref['phrasings']}) reach a similarity of at least {ref['lowest']:.3f} to "
+             f"their skill (median {ref['median']:.3f})."]
+    for r in out["instructions"]:
+        order = sorted(range(len(out["skills"])),
+                       key=lambda i: (-r["weights"][i], -r["similarity"][i]))[:5]
+        top = out["skills"].index(r["top_skill"])
+        lines += ["", f"### \"{r['instruction']}\"", "",
+                  f"Acts with the weighted adapters of the skills below and the gates of "
+                  f"{r['top_skill']} ({out['names'][top]}).", "",
+                  "| skill | name | arm | similarity Sm | weight ω |", "|---|---|---|---|---|"]
+        lines += [f"| {out['skills'][i]} | {out['names'][i]} | {out['embodiments'][i]} | "
+                  f"{r['similarity'][i]:.3f} | {r['weights'][i]:.3f} |" for i in order]
+        if r["below_reference"]:
+            lines += ["", f"**No skill it can be routed to matches it well:** its best "
+                      f"similarity among them, {r['best_similarity']:.3f}, is below that of "
+                      "every held-out phrasing of a learned skill. The weights still sum to "
+                      "1, and the agent would act with that aggregate."]
+        if r["masked_better"]:
+            i = out["skills"].index(r["masked_better"])
+            lines += ["", f"{r['masked_better']} ({out['names'][i]}, {out['embodiments'][i]}) "
+                      f"matches it better ({r['similarity'][i]:.3f}), but the embodiment mask "
+                      f"(embed `bare+embodiment`) routes a {embodiment} instruction among the "
+                      f"{embodiment} skills only."]
+        if r["truncated"]:
+            lines += ["", "The text encoder truncated this instruction (too many tokens)."]
+    return out, "\n".join(lines)
+
+
 def compare(runs: list[str]) -> str:
     """One table of every evaluated run and method (`<run>/results.json`)."""
     from sc_jax import evaluation
@@ -201,6 +274,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--embed", choices=EMBED_MODES,
                    help="re-evaluate SkillsCrafter with these routing embeddings at inference "
                         "only (report in RUN/eval_embed_EMBED/)")
+    p.add_argument("--route", nargs="+", metavar="TEXT",
+                   help="print how SkillsCrafter routes these instructions (no evaluation)")
+    p.add_argument("--embodiment", choices=("franka", "ur5"),
+                   help="the robot the --route instructions are for")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
     if a.compare:
@@ -208,6 +285,18 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if not a.run:
         p.error("give a run directory, or --compare RUN …")
+    if a.route:
+        if a.embodiment is None:
+            p.error("--route needs --embodiment franka|ur5 (the template and the embodiment "
+                    "mask depend on the robot)")
+        try:
+            print(route_run(a.run, a.route, a.embodiment, routing=a.routing, embed=a.embed)[1])
+        except (FileNotFoundError, ValueError, TypeError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        return 0
+    if a.embodiment:
+        p.error("--embodiment goes with --route")
     if a.episodes < 1:
         p.error("--episodes must be positive")
     try:

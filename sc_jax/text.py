@@ -59,9 +59,19 @@ def prompt(embodiment: str, instruction: str) -> str:
     if name is None:
         valid = ", ".join(EMBODIMENTS.values())
         raise ValueError(f"unknown embodiment {embodiment!r}; valid: {valid} (any case)")
+    return f'You are a {name} robot using end-effector control. The task is ' \
+        f'"{check_instruction(instruction)}".'
+
+
+def check_instruction(instruction: str) -> str:
+    """An instruction as given, once it is known to be a usable one: a str with at least one
+    letter or digit (an empty or blank one would route on the template or on nothing)."""
     if not isinstance(instruction, str):
         raise TypeError(f"instruction must be a str, got {type(instruction).__name__}")
-    return f'You are a {name} robot using end-effector control. The task is "{instruction}".'
+    if not any(c.isalnum() for c in instruction):
+        raise ValueError(f"instruction {instruction!r} has no words: give the task in words, "
+                         "e.g. \"open the drawer\"")
+    return instruction
 
 
 @dataclass(frozen=True)

@@ -73,6 +73,11 @@ def test_prompt_template_exact():
     assert T.prompt("FRANKA", "x") == T.prompt("franka", "x")
     with pytest.raises(ValueError, match="Franka, UR5"):
         T.prompt("panda", "x")
+    for blank in ("", "   ", "?!", "\n"):  # nothing to route on but the template
+        with pytest.raises(ValueError, match="has no words"):
+            T.prompt("franka", blank)
+    with pytest.raises(TypeError, match="str"):
+        T.prompt("franka", None)
 
 
 def test_input_errors(encoder):

@@ -36,11 +36,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+import tasks
 from sc_jax import knowledge, orthogonal, subspace, training
 from sc_jax import lora as lora_lib
 from sc_jax import policy as policy_lib
 from sc_jax.methods import base
-from sc_jax.text import TextEncoder, prompt
+from sc_jax.text import TextEncoder, check_instruction, prompt
 from tasks import runner
 from tasks.core import SkillEnv
 
@@ -217,16 +218,74 @@ class SkillsCrafter:
         sims = np.asarray(_similarities(jnp.asarray(queries), self.kb.subspaces(upto)))
         mode = "top" if cfg.top else cfg.weights
         floor = cfg.top_floor if (mode == "official" and over_all) else None
-        n_skills = sims.shape[1]
-        keep = np.ones(n_skills, bool)
-        if cfg.embed == "bare+embodiment":
-            same = np.array([e.embodiment == embodiment
-                             for e in self.kb.entries[: upto or len(self.kb)]])
-            if same.any():  # route among the skills of this robot only (Eq. 11 over them)
-                keep = same
+        keep = self.candidates(embodiment, upto)
         w = np.zeros(sims.shape, np.float32)
         w[:, keep] = np.asarray(_weights(jnp.asarray(sims[:, keep]), cfg.gamma, mode, floor))
         return w
+
+    def candidates(self, embodiment: str, upto: int | None = None) -> np.ndarray:
+        """Which learned skills `[0, upto)` a query of `embodiment` is routed among `[T]`
+        (bool): all of them, or with `embed="bare+embodiment"` those of the same robot
+        (all of them while it has none)."""
+        same = np.array([e.embodiment == embodiment
+                         for e in self.kb.entries[: upto or len(self.kb)]])
+        if self.cfg.embed == "bare+embodiment" and same.any():
+            return same  # route among the skills of this robot only (Eq. 11 over them)
+        return np.ones(same.shape, bool)
+
+    def explain_routing(self, texts: list[str], embodiment: str) -> dict:
+        """How SkSI routes free-text instructions for a robot: per instruction the similarity
+        Sm to every learned skill (Eq. 9–10), the weights ω (Eq. 11 or the configured rule,
+        over every learned skill as at inference) and the top-1 skill whose gates act.
+
+        `reference`: the same similarity for the registered held-out phrasings of every
+        learned skill against that skill's own subspace (their lowest and median), so that a
+        query's best similarity can be read against what known skills' unseen wordings reach.
+        An instruction no learned skill matches still gets weights that sum to 1 (the agent
+        acts with that aggregate); `below_reference` flags it. Long instructions are truncated
+        by the text encoder (`truncated`).
+        """
+        if self.cfg.vm:
+            raise ValueError("this knowledge base routes on the initial observation (`vm`), "
+                             "not on the instruction")
+        if len(self.kb) == 0:
+            raise ValueError("no skill learned yet: nothing to route to")
+        texts = [check_instruction(t) for t in texts]
+        if not texts:
+            raise ValueError("give at least one instruction")
+        prompt(embodiment, texts[0])  # an unknown embodiment → a clear error
+        q = self.route_embeddings(embodiment, texts)
+        sims = np.asarray(_similarities(jnp.asarray(q), self.kb.subspaces()))
+        w = self.weights(q, embodiment)
+        ref = []
+        for i, e in enumerate(self.kb.entries):
+            held_out = [p for v in tasks.make(e.skill_id).variations for p in v.test]
+            x = self.route_embeddings(e.embodiment, held_out)
+            ref += np.asarray(_similarities(jnp.asarray(x), self.kb.subspaces()))[:, i].tolist()
+        lowest = float(np.min(ref))
+        limit = self.encoder.max_seq_length - 2  # [CLS] and [SEP]
+        keep = self.candidates(embodiment)
+        rows = []
+        for i, t in enumerate(texts):
+            shown = prompt(embodiment, t) if self.cfg.embed == "template" else t
+            tokens = len(self.encoder.tokenizer.encode(shown, add_special_tokens=False).ids)
+            best = float(sims[i][keep].max())
+            # A skill the routing may not use (the embodiment mask) that matches better.
+            other = np.where(keep, -np.inf, sims[i])
+            rows.append({"instruction": t, "similarity": sims[i].tolist(),
+                         "weights": w[i].tolist(), "top_skill": self.kb.entries[
+                             int(np.argmax(w[i]))].skill_id,
+                         "best_similarity": best, "below_reference": best < lowest,
+                         "masked_better": (self.kb.entries[int(np.argmax(other))].skill_id
+                                           if other.max() > best else None),
+                         "truncated": tokens > limit})
+        return {"embodiment": embodiment, "skills": self.kb.skill_ids,
+                "names": [e.name for e in self.kb.entries],
+                "embodiments": [e.embodiment for e in self.kb.entries],
+                "rule": "top" if self.cfg.top else self.cfg.weights, "embed": self.cfg.embed,
+                "reference": {"lowest": lowest, "median": float(np.median(ref)),
+                              "phrasings": len(ref)},
+                "instructions": rows}
 
     # ----- MSkA ---------------------------------------------------------------------------
     def initialise(self, data: base.StageData, key: jax.Array) -> tuple[dict, Any, np.ndarray]:
