@@ -284,6 +284,18 @@ def prepare_inputs(preset: str, skills) -> tuple[RunConfig, dict]:
     return cfg, demos
 
 
+def demo_oracle(skills, **overrides):
+    """The per-skill oracle (`sc_jax.oracle.Oracle`) at the `demo` preset's data size and
+    optimisation over `skills`, from `prepare_inputs`; `overrides`: other `OracleConfig`
+    fields (e.g. `out`, `episodes`). Returns `(oracle, cfg, demos)`."""
+    from sc_jax.oracle import Oracle, config_for
+
+    cfg, demos = prepare_inputs("demo", skills)
+    oracle = Oracle(config_for(cfg.data, cfg.train, base=cfg.pretrain.out, progress=False,
+                               **overrides))
+    return oracle, cfg, demos
+
+
 def make_method(name: str, cfg: RunConfig, params, pc, encoder):
     from sc_jax.methods import SeqFT, SkillsCrafter
 

@@ -76,12 +76,11 @@ def main() -> None:
     import train
     from sc_jax import agent, training
     from sc_jax import policy as policy_lib
-    from sc_jax.oracle import Oracle, config_for, episode_key, train_epochs
+    from sc_jax.oracle import episode_key, train_epochs
     from tasks import dataset, runner
 
-    cfg, demos_all = train.prepare_inputs("demo", args.skills)  # the demo's training sets
-    ocfg = config_for(cfg.data, cfg.train, base=cfg.pretrain.out, progress=False)
-    o = Oracle(ocfg)
+    o, cfg, demos_all = train.demo_oracle(args.skills)  # the demo's training sets
+    ocfg = o.cfg
     learner = agent.make_agent(o.policy, ocfg.replan_every)
 
     def collected_demos(env, eps, res, keep) -> dataset.Demos:

@@ -48,13 +48,11 @@ def main() -> None:
 
     import tasks
     import train
-    from sc_jax.oracle import Oracle, config_for, episode_key, train_episodes
+    from sc_jax.oracle import episode_key, train_episodes
     from tasks import dataset, runner
 
-    cfg, _ = train.prepare_inputs("demo", args.skills)
-    t = cfg.train
-    ocfg = config_for(cfg.data, t, base=cfg.pretrain.out, progress=False)
-    o = Oracle(ocfg)
+    o, cfg, _ = train.demo_oracle(args.skills)
+    t, ocfg = cfg.train, o.cfg
 
     def optimizer(name: str, steps: int):
         """None: the oracle's own constant-rate Adam (its compiled epoch)."""

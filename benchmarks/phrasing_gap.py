@@ -43,12 +43,10 @@ def main() -> None:
 
     import tasks
     import train
-    from sc_jax.oracle import Oracle, config_for, episode_key
+    from sc_jax.oracle import episode_key
     from tasks import runner
 
-    cfg, _ = train.prepare_inputs("demo", args.skills)
-    o = Oracle(config_for(cfg.data, cfg.train, base=cfg.pretrain.out, out=args.out,
-                          episodes=args.episodes, progress=False))
+    o, _, _ = train.demo_oracle(args.skills, out=args.out, episodes=args.episodes)
 
     rows = []
     for skill in args.skills:
