@@ -52,7 +52,6 @@ def resolve(params: dict, context: dict) -> tuple[Any, policy_lib.Gates]:
     return adapters, gates
 
 
-@functools.cache
 def make_agent(config: policy_lib.PolicyConfig, replan_every: int = 1,
                ensemble: float | None = None) -> runner.Policy:
     """The policy as a `tasks.runner.Policy` (cached: one object, one compile per skill).
@@ -75,6 +74,12 @@ def make_agent(config: policy_lib.PolicyConfig, replan_every: int = 1,
         if not math.isfinite(ensemble):
             raise ValueError(f"ensemble decay must be finite, got {ensemble}")
         return _ensemble_agent(config, float(ensemble))
+    return _receding_agent(config, replan_every)
+
+
+@functools.cache
+def _receding_agent(config: policy_lib.PolicyConfig, replan_every: int) -> runner.Policy:
+    """`make_agent(config, replan_every)`: see there."""
 
     def init(params, context, state):
         # `step = replan_every` forces a forward pass at the first step.
@@ -108,6 +113,7 @@ def make_agent(config: policy_lib.PolicyConfig, replan_every: int = 1,
     return runner.Policy(init, apply, f"agent/{config!r}/{replan_every}", obs_only=True)
 
 
+@functools.cache
 def _ensemble_agent(config: policy_lib.PolicyConfig, decay: float) -> runner.Policy:
     """`make_agent(config, 1, ensemble=decay)`: see there."""
     z = config.chunk

@@ -409,6 +409,7 @@ def test_agent_executes_chunks_with_the_chosen_replanning(setup):
     for every in (1, 2, 4):
         pol = agent.make_agent(CFG, every)
         assert agent.make_agent(CFG, every) is pol  # cached: one compiled rollout per skill
+        assert agent.make_agent(CFG, every, ensemble=None) is pol
         carry = pol.init(ap, ctx, _State(obs[0]))
         for t in range(5):
             a, carry = pol.apply(ap, ctx, carry, _State(obs[t]), jax.random.key(0))
@@ -430,6 +431,7 @@ def test_agent_temporal_ensembling_is_the_weighted_mean_of_overlapping_predictio
                                                 config=CFG)[0], CFG.decode)) for o in obs]
     for m in (0.0, -0.5, 0.7):
         pol = agent.make_agent(CFG, 1, ensemble=m)
+        assert agent.make_agent(CFG, 1, ensemble=m) is pol  # cached like the default
         carry = pol.init(ap, ctx, _State(obs[0]))
         for t in range(len(obs)):
             a, carry = pol.apply(ap, ctx, carry, _State(obs[t]), jax.random.key(0))
