@@ -141,6 +141,25 @@ class Oracle:
                                                mesh=training.host_mesh())
         self.template = jax.eval_shape(
             lambda: policy_lib.init_adapters(jax.random.key(0), self.policy, cfg.rank))
+        self.shapes: dict[str, int] | None = None  # sample-set shape shared by skills
+
+    def share_shapes(self, skills: list[str]) -> dict[str, int] | None:
+        """Pad every skill's training set to one shape, the largest of `skills`' (those with
+        demonstrations; `methods.base.stream_shapes`), so that one compiled epoch serves them
+        all. The trained adapters are the same bit for bit (`tests/test_training.py`)."""
+        from sc_jax.methods import base
+        from tasks import dataset
+
+        sets = []
+        for s in skills:
+            try:
+                d = dataset.load(self.cfg.demos, s)
+            except dataset.DatasetError:
+                continue  # `adapter` says what is missing when it gets there
+            sets.append(dataset.first_episodes(d, min(train_episodes(self.cfg, s),
+                                                      d.num_episodes)))
+        self.shapes = base.stream_shapes(sets) if sets else None
+        return self.shapes
 
     # ----- training -----------------------------------------------------------------------
     def adapter_config(self, demos, seed: int) -> dict:
@@ -192,7 +211,7 @@ class Oracle:
                                      self.encoder, self.policy.chunk)
         key = jax.random.fold_in(jax.random.key(seed), int(demos.skill_id[1:]))
         k_init, k_fit = jax.random.split(key)
-        return training.to_device(host), k_init, k_fit
+        return training.to_device(host, **(self.shapes or {})), k_init, k_fit
 
     def train_adapter(self, demos, seed: int, optimizer=None) -> tuple[object, dict]:
         """A fresh rank-`cfg.rank` LoRA trained on the first `train_episodes` of `demos` (not
@@ -441,6 +460,7 @@ def main(argv: list[str] | None = None) -> int:
     if not cfg.seeds:
         print("error: --seeds needs at least one seed", file=sys.stderr)
         return 2
+    oracle.share_shapes(skills)  # one compiled epoch for every skill
     legacy = sorted(p.parent.name for p in Path(cfg.out).glob("S*/eval.json"))
     if legacy:
         print(f"[oracle] {cfg.out} holds caches of the earlier single-seed layout "

@@ -120,6 +120,13 @@ def test_oracle_trains_evaluates_on_its_episodes_and_caches(tmp_path, monkeypatc
         report=str(tmp_path / "oracle.md"), train_episodes=16, epochs=2, real_epochs=3,
         batch_size=64, episodes=8, text_cache=str(tmp_path / "text_cache.npz"), progress=False)
     orc = oracle.Oracle(cfg)
+    # One sample-set shape for the skills that have demonstrations (S1 has none here).
+    from sc_jax.methods import base
+    from tasks import dataset
+
+    demos = dataset.load(cfg.demos, "S13")
+    assert orc.share_shapes(["S13", "S1"]) == base.stream_shapes([demos])
+    assert orc.training_set(demos, 0)[0].capacity == orc.shapes["capacity"]
     row = orc.evaluate("S13", seed=0)
     adapters, record = orc.adapter("S13", seed=0)  # served from its checkpoint now
     assert record == row["config"]["adapter"] and record["samples"] > 0
