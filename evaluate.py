@@ -49,6 +49,24 @@ EMBED_MODES = ("template", "bare", "bare+embodiment")
 FINAL = "final_eval.json"  # <run>/<method>/: the last final evaluation and what it was of
 
 
+def with_inference_routing(cfg, routing: str | None, embed: str | None):
+    """A run's `RunConfig` with SkillsCrafter's SkSA rule (`--routing`) and routing
+    embeddings (`--embed`) replaced for inference; None keeps the run's own."""
+    import dataclasses
+
+    sk = cfg.skillscrafter
+    if routing is not None:
+        if routing not in ROUTINGS:
+            raise ValueError(f"routing must be one of {ROUTINGS}, not {routing!r}")
+        sk = dataclasses.replace(sk, top=True) if routing == "top" else \
+            dataclasses.replace(sk, top=False, weights=routing)
+    if embed is not None:
+        if embed not in EMBED_MODES:
+            raise ValueError(f"embed must be one of {EMBED_MODES}, not {embed!r}")
+        sk = dataclasses.replace(sk, embed=embed)
+    return dataclasses.replace(cfg, skillscrafter=sk)
+
+
 def final_record(run: Path, name: str, method, pc, *, episodes: int, seed: int,
                  skills: tuple[str, ...], replan_every: int, progress: bool = True,
                  reuse: bool = False, store: bool = True,
@@ -101,7 +119,6 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
     knowledge base and settings (`final_record`) instead of evaluating it again.
     """
     runtime.configure()
-    import dataclasses
 
     import numpy as np
 
@@ -113,21 +130,9 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
     run = Path(run)
     cfg, state_all = train_mod.load_run(run)  # (not `progress`: that is the bar flag)
     out_dir = run
-    if routing is not None:
-        if routing not in ROUTINGS:
-            raise ValueError(f"routing must be one of {ROUTINGS}, not {routing!r}")
-        sk = cfg.skillscrafter
-        sk = dataclasses.replace(sk, top=True) if routing == "top" else \
-            dataclasses.replace(sk, top=False, weights=routing)
-        cfg = dataclasses.replace(cfg, skillscrafter=sk)
-        methods = ["skillscrafter"]
-    if embed is not None:
-        if embed not in EMBED_MODES:
-            raise ValueError(f"embed must be one of {EMBED_MODES}, not {embed!r}")
-        cfg = dataclasses.replace(cfg, skillscrafter=dataclasses.replace(cfg.skillscrafter,
-                                                                         embed=embed))
-        methods = ["skillscrafter"]
+    cfg = with_inference_routing(cfg, routing, embed)
     if routing is not None or embed is not None:
+        methods = ["skillscrafter"]
         out_dir = run / "_".join(["eval"] + ([routing] if routing else [])
                                  + ([f"embed_{embed}"] if embed else []))
     seed = cfg.seed if seed is None else seed
@@ -183,7 +188,6 @@ def route_run(run: str | Path, texts: list[str], embodiment: str, *,
     """SkillsCrafter's routing of free-text instructions on a run's final knowledge base
     (`SkillsCrafter.explain_routing`) and its markdown."""
     runtime.configure()
-    import dataclasses
 
     import train as train_mod
     from sc_jax.pretrain import load_base
@@ -197,17 +201,7 @@ def route_run(run: str | Path, texts: list[str], embodiment: str, *,
     if "skillscrafter" not in state["methods"]:
         raise ValueError(f"{run} has no SkillsCrafter knowledge base to route with; it has "
                          f"{sorted(state['methods'])}")
-    sk = cfg.skillscrafter
-    if routing is not None:
-        if routing not in ROUTINGS:
-            raise ValueError(f"routing must be one of {ROUTINGS}, not {routing!r}")
-        sk = dataclasses.replace(sk, top=True) if routing == "top" else \
-            dataclasses.replace(sk, top=False, weights=routing)
-    if embed is not None:
-        if embed not in EMBED_MODES:
-            raise ValueError(f"embed must be one of {EMBED_MODES}, not {embed!r}")
-        sk = dataclasses.replace(sk, embed=embed)
-    cfg = dataclasses.replace(cfg, skillscrafter=sk)
+    cfg = with_inference_routing(cfg, routing, embed)
     params, pc, _ = load_base(cfg.pretrain.out, cfg.pretrain.policy)
     method = train_mod.make_method("skillscrafter", cfg, params, pc,
                                    TextEncoder(cache_path=cfg.text_cache))

@@ -91,12 +91,12 @@ def main() -> None:
                 print(json.dumps(row), flush=True)
         runtime.relieve_map_pressure(where=f"after {skill}")
 
+    base = {(r["skill"], r["seed"]): r["success"] for r in rows if r["mode"] == "rh"}
+
     def mean(mode, rh=False):
-        per = [r["success"] - (next(q["success"] for q in rows if q["mode"] == "rh"
-                                    and q["skill"] == r["skill"] and q["seed"] == r["seed"])
-                               if rh else 0.0)
-               for r in rows if r["mode"] == mode]
-        return float(np.mean(per))
+        """Mean success of `mode` over skills and seeds (`rh`: minus the receding horizon's)."""
+        return float(np.mean([r["success"] - (base[r["skill"], r["seed"]] if rh else 0.0)
+                              for r in rows if r["mode"] == mode]))
 
     modes = [name(m) for m in args.modes]
     summary = {"skills": args.skills, "seeds": args.seeds, "episodes": args.episodes,

@@ -214,8 +214,13 @@ class SkillsCrafter:
         `over_all`: routing over every learned skill (SkSI), where the `official` variant's
         top floor applies; INA routes over the earlier skills and does not use it.
         """
-        cfg = self.cfg
         sims = np.asarray(_similarities(jnp.asarray(queries), self.kb.subspaces(upto)))
+        return self._weights_of(sims, embodiment, upto, over_all)
+
+    def _weights_of(self, sims: np.ndarray, embodiment: str, upto: int | None,
+                    over_all: bool) -> np.ndarray:
+        """`weights` from the similarities `[N, T]` it computes."""
+        cfg = self.cfg
         mode = "top" if cfg.top else cfg.weights
         floor = cfg.top_floor if (mode == "official" and over_all) else None
         keep = self.candidates(embodiment, upto)
@@ -256,12 +261,15 @@ class SkillsCrafter:
         prompt(embodiment, texts[0])  # an unknown embodiment → a clear error
         q = self.route_embeddings(embodiment, texts)
         sims = np.asarray(_similarities(jnp.asarray(q), self.kb.subspaces()))
-        w = self.weights(q, embodiment)
-        ref = []
+        w = self._weights_of(sims, embodiment, None, over_all=True)
+        # Every learned skill's held-out phrasings, embedded as its own queries would be.
+        own, x = [], []
         for i, e in enumerate(self.kb.entries):
             held_out = [p for v in tasks.make(e.skill_id).variations for p in v.test]
-            x = self.route_embeddings(e.embodiment, held_out)
-            ref += np.asarray(_similarities(jnp.asarray(x), self.kb.subspaces()))[:, i].tolist()
+            own += [i] * len(held_out)
+            x.append(self.route_embeddings(e.embodiment, held_out))
+        ref_sims = np.asarray(_similarities(jnp.asarray(np.concatenate(x)), self.kb.subspaces()))
+        ref = ref_sims[np.arange(len(own)), own]
         lowest = float(np.min(ref))
         limit = self.encoder.max_seq_length - 2  # [CLS] and [SEP]
         keep = self.candidates(embodiment)
@@ -284,7 +292,7 @@ class SkillsCrafter:
                 "embodiments": [e.embodiment for e in self.kb.entries],
                 "rule": "top" if self.cfg.top else self.cfg.weights, "embed": self.cfg.embed,
                 "reference": {"lowest": lowest, "median": float(np.median(ref)),
-                              "phrasings": len(ref)},
+                              "phrasings": int(len(ref))},
                 "instructions": rows}
 
     # ----- MSkA ---------------------------------------------------------------------------
