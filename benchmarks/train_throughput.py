@@ -13,7 +13,11 @@ Prints one JSON object:
 - `plain_vs_flax`: the same LoRA training step with the forward pass written in plain
   `jax.numpy` over the same parameter tree (checked equal to the Flax module's output), its
   samples/s and the ratio flax/plain (≥ 1 means the Flax module is not slower);
-- `shard_speedup`: LoRA samples/s with the minibatch sharded over the devices ÷ unsharded.
+- `shard_speedup`: LoRA samples/s with the minibatch sharded over the devices ÷ unsharded
+  (no sharding constraint on replicated inputs: every device computes the whole minibatch);
+- `one_device_over_sharded`: LoRA samples/s with the samples, parameters and step on the
+  first device alone (XLA's intra-op threads are the only parallelism; no all-reduce) ÷ the
+  sharded step's.
 
 Every variant is compiled first and then timed interleaved (A, B, A, B, …): the machine is
 shared, so ratios within a run are meaningful and absolute numbers drift.
@@ -200,25 +204,31 @@ def main() -> None:
     variants = {
         "lora": (training.bc_loss(cfg, train="adapters"), adapters, params, mesh),
         "lora_unsharded": (training.bc_loss(cfg, train="adapters"), adapters, params, None),
+        "lora_one_device": (training.bc_loss(cfg, train="adapters"), adapters, params, "one"),
         "lora_plain": (plain_lora_loss(cfg), adapters, params, mesh),
         "full": (training.bc_loss(cfg, train="base"), params, None, mesh),
     }
-    compiled, states, compile_s, flops = {}, {}, {}, {}
+    compiled, states, compile_s, flops, inputs = {}, {}, {}, {}, {}
     for name, (loss, trainable, frozen, m) in variants.items():
+        d, where = data, None
+        if m == "one":  # everything on the first device: the step runs there alone
+            m, dev = None, jax.local_devices()[0]
+            d, trainable, frozen = jax.device_put((data, trainable, frozen), dev)
+            where = jax.sharding.SingleDeviceSharding(dev)
         epoch = training.make_train_epoch(loss, opt, args.batch, mesh=m, donate=False)
-        state = training.init_state(trainable, opt)
+        state = training.init_state(trainable, opt, where)
         t0 = time.perf_counter()
-        lowered = epoch.lower(state, frozen, data, jax.random.key(0))
+        lowered = epoch.lower(state, frozen, d, jax.random.key(0))
         exe = lowered.compile()
         compile_s[name] = time.perf_counter() - t0
         flops[name] = step_flops(loss, trainable, frozen, training.gather(
-            data, jnp.arange(args.batch)), args.batch)
-        compiled[name], states[name] = (exe, frozen), state
+            d, jnp.arange(args.batch)), args.batch)
+        compiled[name], states[name], inputs[name] = (exe, frozen), state, d
     times = {k: [] for k in variants}
     for r in range(args.repeats + 1):
         for name, (exe, frozen) in compiled.items():
             t0 = time.perf_counter()
-            out = exe(states[name], frozen, data, jax.random.key(r))
+            out = exe(states[name], frozen, inputs[name], jax.random.key(r))
             jax.block_until_ready(out)
             if r:  # the first round warms up
                 times[name].append(time.perf_counter() - t0)
@@ -239,6 +249,7 @@ def main() -> None:
                           "flax_over_plain": round(sps["lora"] / sps["lora_plain"], 3),
                           "max_abs_output_diff": max_diff},
         "shard_speedup": round(sps["lora"] / sps["lora_unsharded"], 3),
+        "one_device_over_sharded": round(sps["lora_one_device"] / sps["lora"], 3),
         "compile_seconds": {k: round(v, 1) for k, v in compile_s.items()},
         "epoch_seconds_median": {k: round(float(np.median(v)), 3) for k, v in times.items()},
         "note": "2 shared CPU cores: ratios within this run are meaningful, absolute rates "

@@ -298,7 +298,7 @@ def make_evaluate(loss_fn: LossFn, batch_size: int = 512):
 
 
 def init_state(trainable: Any, optimizer: optax.GradientTransformation,
-               sharding: NamedSharding | None = None) -> TrainState:
+               sharding: jax.sharding.Sharding | None = None) -> TrainState:
     """Optimiser state for `trainable`, both put on `sharding` (default replicated)."""
     if sharding is None:
         sharding = NamedSharding(host_mesh(), P())
