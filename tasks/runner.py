@@ -125,6 +125,29 @@ def relabelled(learner: Policy, labeller: Policy) -> Policy:
     return Policy(init, apply, cache_id)
 
 
+@functools.cache
+def phase_observer(env: SkillEnv) -> Policy:
+    """The skill's scripted expert as an observer: its phase machine advanced on the states it
+    is shown, acting as the expert would; for `relabelled(learner, phase_observer(env))` with
+    `record=True`, the recorded `action [5]` is `(phase, 0, 0, 0, 0)` instead of a label.
+
+    `phase` is the expert's waypoint index after the step (`tasks.expert.follow`; the number of
+    waypoints once it has passed the last): how far through its own plan the expert judges the
+    episode to be. The machine advances when the TCP holds at a waypoint or when that
+    waypoint's timeout runs out, so a phase can be passed by waiting; a learner that never
+    reaches a waypoint without a timeout leaves the observer there. For skills whose expert
+    carry has a `phase` (every skill's `follow`-based expert)."""
+    def init(params, context, state):
+        return env.expert_init(state, context["variation"])
+
+    def apply(params, context, carry, state, key):
+        action, new = env.expert(state, carry, context["variation"])
+        report = jnp.zeros((5,), jnp.float32).at[0].set(new["phase"].astype(jnp.float32))
+        return report, new
+
+    return Policy(init, apply, f"phase_observer/{env.skill_id}")
+
+
 def _no_carry(params, context, state):
     return ()
 

@@ -1,6 +1,7 @@
 """The tasks/ API beyond the per-skill smoke test: NaN fallback, latency, dataset format, CLIs."""
 
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -247,3 +248,42 @@ def test_relabelled_executes_the_learner_and_records_the_labeller(env):
         runner.rollout(runner.relabelled(runner.ZERO_POLICY, scripted), env, jax.random.key(6),
                        n, steps, episodes=ep, record=True, compiler_options=runner.FAST_COMPILE,
                        context={**ctx, "action_noise": jnp.full((n,), 0.1)})
+
+
+def test_phase_observer_follows_the_expert_plan_by_its_timeouts_on_a_still_arm(env):
+    """`tasks.runner.phase_observer`: a learner holding still never reaches a waypoint, so the
+    observer's phase machine advances by timeouts only. S13's plan (`s13_grab_dolls.py`):
+    waypoint 0 has the default timeout of 60 steps, waypoint 1 a timeout of 40, waypoint 2 one
+    of 60 — by hand, the phase after step i is 0 for i < 59, 1 for 59 ≤ i < 99, and 2 from
+    step 99 to the end of the 150 steps. `benchmarks/failure_phases.py`'s read-outs of that
+    record: the last phase and the first step of each phase."""
+    import importlib.util
+
+    from tasks import runner
+
+    n, steps = 4, 150
+    ep = runner.sample_episodes(env, jax.random.key(8), n)
+    observer = runner.phase_observer(env)
+    assert runner.phase_observer(env) is observer  # cached: one program per skill
+    res = runner.rollout(runner.relabelled(runner.ZERO_POLICY, observer), env,
+                         jax.random.key(8), n, steps, episodes=ep,
+                         context={"variation": jnp.asarray(ep.variation)}, record=True,
+                         compiler_options=runner.FAST_COMPILE)
+    phase = res.trajectory["action"][..., 0]
+    want = np.where(np.arange(steps) < 59, 0, np.where(np.arange(steps) < 99, 1, 2))
+    np.testing.assert_array_equal(phase, np.broadcast_to(want, (n, steps)))
+    np.testing.assert_array_equal(res.trajectory["action"][..., 1:], 0.0)
+    assert not res.success.any()
+
+    spec = importlib.util.spec_from_file_location(
+        "failure_phases", Path(__file__).resolve().parents[1] / "benchmarks/failure_phases.py")
+    fp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fp)
+    np.testing.assert_array_equal(fp.end_phases(phase, res.length), [2] * n)
+    np.testing.assert_array_equal(fp.entry_steps(phase, res.length, 3), [[0, 59, 99, -1]] * n)
+    # an episode that ended (succeeded) at step 70: its last phase is the one at step 69, and
+    # it never entered phase 2
+    short = np.asarray([70, steps])
+    np.testing.assert_array_equal(fp.end_phases(phase[:2], short), [1, 2])
+    np.testing.assert_array_equal(fp.entry_steps(phase[:2], short, 2), [[0, 59, -1], [0, 59, 99]])
+    assert fp.shares([0, 2, 2, 1], 3) == [0.25, 0.25, 0.5, 0.0]
