@@ -19,6 +19,9 @@ Prints one JSON line per skill and seed:
 - `reached`: per phase `k < n`, the share of episodes (oracle / expert) that left phase k in
   fewer steps than its timeout — that reached waypoint k — and `timed_out` the share that
   left it at the timeout (where the timeout is unknown, every exit counts as reached);
+- `closest_cm_median`: per phase, the median over the episodes that acted in it of the
+  closest the TCP came to the phase's waypoint (cm; exact below 6 cm per axis, a lower bound
+  beyond: `phase_observer`'s `reach`), oracle / expert;
 - `closed`: share of the oracle's episodes whose gripper closed at some step
   (`closed_from_start`: closed at the first step, a push skill); `first_close_on_experts_object`:
   among the episodes where both the oracle and the expert closed during the episode, the
@@ -145,6 +148,22 @@ def reached(phase, length, n: int, limit: list) -> tuple[list[float], list[float
             [round(float(np.mean((d[:, k] >= 0) & ~by_reach[k])), 4) for k in range(n)])
 
 
+def closest_per_phase(phase, reach, length, n: int):
+    """`[N, n + 1]`: per episode and phase, the smallest `reach` (the distance to the phase's
+    waypoint, `tasks.runner.phase_observer`) over the steps acting in that phase (NaN if none).
+    Step i acts in the phase before it (the recorded phase is the one after the step)."""
+    import numpy as np
+
+    before = np.concatenate([np.zeros_like(phase[:, :1]), phase[:, :-1]], axis=1)
+    active = np.arange(phase.shape[1])[None, :] < np.asarray(length)[:, None]
+    out = np.full((phase.shape[0], n + 1), np.nan)
+    for k in range(n + 1):
+        sel = active & (before == k)
+        vals = np.where(sel, reach, np.inf).min(1)
+        out[:, k] = np.where(sel.any(1), vals, np.nan)
+    return out
+
+
 def shares(values, n: int) -> list[float]:
     import numpy as np
 
@@ -217,6 +236,9 @@ def main() -> None:
             e_obj = first_close_object(ref.trajectory["obs"], ref.length)
             both = (o_obj >= 0) & (e_obj >= 0)
             o_reach, o_time = reached(phase, res.length, n, limit)
+            o_close = closest_per_phase(phase, res.trajectory["action"][..., 1], res.length, n)
+            e_close = closest_per_phase(ref_phase, ref.trajectory["action"][..., 1], ref.length,
+                                        n)
             e_reach, e_time = reached(ref_phase, ref.length, n, limit)
             row = {
                 "skill": skill, "seed": seed, "episodes": args.episodes,
@@ -224,6 +246,7 @@ def main() -> None:
                 "phases": n, "timeouts": limit,
                 "reached": {"oracle": o_reach, "expert": e_reach},
                 "timed_out": {"oracle": o_time, "expert": e_time},
+                "closest_cm_median": {"oracle": _medians(o_close), "expert": _medians(e_close)},
                 "closed": float(np.mean(o_obj != -1)),
                 "closed_from_start": float(np.mean(o_obj == -2)),
                 "first_close_on_experts_object": (float(np.mean(o_obj[both] == e_obj[both]))
@@ -254,10 +277,22 @@ def main() -> None:
         Path(args.report).write_text(markdown(rows, summary))
 
 
+def _medians(closest) -> list:
+    """Per phase: the median over the episodes that acted in it, in cm (None if none did)."""
+    import numpy as np
+
+    return [None if np.all(np.isnan(c)) else round(100 * float(np.nanmedian(c)), 2)
+            for c in closest.T]
+
+
 def _code(c) -> str:
     if isinstance(c, dict) and c.get("commit"):
         return c["commit"][:7] + (" + local changes" if c.get("dirty") else "")
     return str(c)
+
+
+def _cm(v) -> str:
+    return "—" if v is None else f"{v:.1f}"
 
 
 def _pct(v) -> str:
@@ -269,17 +304,20 @@ def markdown(rows: list[dict], summary: dict) -> str:
     expert's plan (left its phase before the timeout), oracle against expert."""
     lines = [
         "| skill | seed | oracle % | expert % | waypoints reached, oracle / expert % (k: …) "
-        "| timed out, oracle % | failed episodes' last phase % | first close on the expert's "
-        "object % |",
-        "|---|---|---|---|---|---|---|---|"]
+        "| closest to each waypoint, oracle / expert cm (median) | timed out, oracle % "
+        "| failed episodes' last phase % | first close on the expert's object % |",
+        "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         reach = " · ".join(f"{k}: {100 * o:.0f}/{100 * e:.0f}" for k, (o, e) in enumerate(
             zip(r["reached"]["oracle"], r["reached"]["expert"], strict=True)))
+        close = " · ".join(f"{k}: {_cm(o)}/{_cm(e)}" for k, (o, e) in enumerate(
+            zip(r["closest_cm_median"]["oracle"][:-1], r["closest_cm_median"]["expert"][:-1],
+                strict=True)))
         timed = " · ".join(f"{k}: {100 * v:.0f}" for k, v in enumerate(r["timed_out"]["oracle"])
                            if v)
         fail = " · ".join(f"{k}: {100 * v:.0f}" for k, v in enumerate(r["failed_end_phase"]) if v)
         lines.append(f"| {r['skill']} | {r['seed']} | {100 * r['success']:.1f} | "
-                     f"{100 * r['expert_success']:.1f} | {reach} | {timed or '—'} | "
+                     f"{100 * r['expert_success']:.1f} | {reach} | {close} | {timed or '—'} | "
                      f"{fail or '—'} | {_pct(r['first_close_on_experts_object'])} |")
     return (f"Generated by `python benchmarks/failure_phases.py` (oracle cache "
             f"`{summary['oracle_dir']}`, {summary['episodes']} held-out-phrasing episodes per "

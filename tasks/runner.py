@@ -129,21 +129,25 @@ def relabelled(learner: Policy, labeller: Policy) -> Policy:
 def phase_observer(env: SkillEnv) -> Policy:
     """The skill's scripted expert as an observer: its phase machine advanced on the states it
     is shown, acting as the expert would; for `relabelled(learner, phase_observer(env))` with
-    `record=True`, the recorded `action [5]` is `(phase, 0, 0, 0, 0)` instead of a label.
+    `record=True`, the recorded `action [5]` is `(phase, reach, 0, 0, 0)` instead of a label.
 
     `phase` is the expert's waypoint index after the step (`tasks.expert.follow`; the number of
     waypoints once it has passed the last): how far through its own plan the expert judges the
     episode to be. The machine advances when the TCP holds at a waypoint or when that
     waypoint's timeout runs out, so a phase can be passed by waiting; a learner that never
-    reaches a waypoint without a timeout leaves the observer there. For skills whose expert
-    carry has a `phase` (every skill's `follow`-based expert)."""
+    reaches a waypoint without a timeout leaves the observer there. `reach` (m) is the length
+    of the arm displacement the expert commands there, `|a[:3]| · max_dpos`: for a
+    `follow`-based phase the distance from the TCP to the phase's waypoint, exact below
+    `max_dpos` (6 cm) per axis and a lower bound beyond (the action is clipped). For skills
+    whose expert carry has a `phase` (every skill's expert)."""
     def init(params, context, state):
         return env.expert_init(state, context["variation"])
 
     def apply(params, context, carry, state, key):
         action, new = env.expert(state, carry, context["variation"])
+        reach = jnp.linalg.norm(action[:3]) * env.embodiment.max_dpos
         report = jnp.zeros((5,), jnp.float32).at[0].set(new["phase"].astype(jnp.float32))
-        return report, new
+        return report.at[1].set(reach), new
 
     return Policy(init, apply, f"phase_observer/{env.skill_id}")
 

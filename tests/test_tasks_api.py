@@ -256,7 +256,7 @@ def test_phase_observer_follows_the_expert_plan_by_its_timeouts_on_a_still_arm(e
     waypoint 0 has the default timeout of 60 steps, waypoint 1 a timeout of 40, waypoint 2 one
     of 60 — by hand, the phase after step i is 0 for i < 59, 1 for 59 ≤ i < 99, and 2 from
     step 99 to the end of the 150 steps. `benchmarks/failure_phases.py`'s read-outs of that
-    record: the last phase and the first step of each phase."""
+    record: the last phase, the first step of each phase, and the closest approach."""
     import importlib.util
 
     from tasks import runner
@@ -272,8 +272,16 @@ def test_phase_observer_follows_the_expert_plan_by_its_timeouts_on_a_still_arm(e
     phase = res.trajectory["action"][..., 0]
     want = np.where(np.arange(steps) < 59, 0, np.where(np.arange(steps) < 99, 1, 2))
     np.testing.assert_array_equal(phase, np.broadcast_to(want, (n, steps)))
-    np.testing.assert_array_equal(res.trajectory["action"][..., 1:], 0.0)
+    np.testing.assert_array_equal(res.trajectory["action"][..., 2:], 0.0)
     assert not res.success.any()
+    # `reach`, the distance to the phase's waypoint: the arm holds and the dolls stand, so it
+    # stays put within a phase (UR5's latency makes the first step differ), and the still arm
+    # is never within waypoint 0's tolerance of 3 cm (it would have left phase 0 early)
+    reach = res.trajectory["action"][..., 1]
+    for lo, hi in ((1, 59), (60, 99), (100, steps)):
+        np.testing.assert_allclose(reach[:, lo:hi], reach[:, lo:lo + 1].repeat(hi - lo, 1),
+                                   atol=2e-3)
+    assert np.all(reach[:, 1:59] > 0.03), reach[:, 1]
 
     spec = importlib.util.spec_from_file_location(
         "failure_phases", Path(__file__).resolve().parents[1] / "benchmarks/failure_phases.py")
@@ -287,3 +295,10 @@ def test_phase_observer_follows_the_expert_plan_by_its_timeouts_on_a_still_arm(e
     np.testing.assert_array_equal(fp.end_phases(phase[:2], short), [1, 2])
     np.testing.assert_array_equal(fp.entry_steps(phase[:2], short, 2), [[0, 59, -1], [0, 59, 99]])
     assert fp.shares([0, 2, 2, 1], 3) == [0.25, 0.25, 0.5, 0.0]
+    # closest approach per phase: the minimum of `reach` over the steps taken in each phase
+    # (step i acts in the phase before it: phase 0 for steps 0 … 59, 1 for 60 … 99)
+    closest = fp.closest_per_phase(phase, reach, res.length, 3)
+    np.testing.assert_allclose(closest[:, 0], reach[:, :60].min(1), rtol=1e-6)
+    np.testing.assert_allclose(closest[:, 1], reach[:, 60:100].min(1), rtol=1e-6)
+    np.testing.assert_allclose(closest[:, 2], reach[:, 100:].min(1), rtol=1e-6)
+    assert np.all(np.isnan(closest[:, 3]))  # never entered
