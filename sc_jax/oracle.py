@@ -20,7 +20,6 @@ interval over the pooled episodes; the S1–S16 means per seed and their spread.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import sys
 import time
@@ -67,10 +66,6 @@ def config_for(data, train, **overrides) -> OracleConfig:
     return OracleConfig(**{"demos": data.root, "train_episodes": data.sim_episodes,
                            "real_train_episodes": data.real_episodes, "epochs": train.epochs,
                            "lr": train.lr, "batch_size": train.batch_size, **overrides})
-
-
-def _fingerprint(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
 def episode_key(seed: int, skill: str):
@@ -127,13 +122,16 @@ class Oracle:
         import jax
         import optax
 
+        from sc_jax import knowledge, pretrain, training
         from sc_jax import policy as policy_lib
-        from sc_jax import pretrain, training
         from sc_jax import text as text_lib
 
         self.cfg = cfg
         self.params, self.policy, _ = pretrain.load_base(cfg.base)
-        self.base_id = _fingerprint(Path(cfg.base) / "config.json")
+        # The base's identity is its weights: its config.json also holds how long pretraining
+        # took, so two bit-identical bases made by two runs hashed apart there (2026-12-20: a
+        # copied `runs/base_demo` retrained every cached LoRA).
+        self.base_id = knowledge.tree_hash(self.params)[:16]
         self.encoder = text_lib.TextEncoder(cache_path=cfg.text_cache)
         self.opt = optax.adam(cfg.lr)
         self.loss = training.bc_loss(self.policy, train="adapters")

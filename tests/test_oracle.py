@@ -168,3 +168,21 @@ def test_oracle_trains_evaluates_on_its_episodes_and_caches(tmp_path, monkeypatc
 
     monkeypatch.setattr(runner, "rollout", no_rollout)
     assert oracle.Oracle(cfg).evaluate("S13", seed=0) == json.loads(json.dumps(row))
+    # The base is known by its weights: the same weights saved again by another run (another
+    # config.json: its pretraining times differ) serve the same cache; other weights do not.
+    import dataclasses
+
+    from sc_jax import checkpoint, knowledge
+
+    again = tmp_path / "base_again"
+    checkpoint.save(again, {"params": params}, kind=pretrain.KIND,
+                    config={"policy": dataclasses.asdict(pc), "pretrain": dataclasses.asdict(pre),
+                            "record": {"seconds": 12.3}})
+    same = oracle.Oracle(dataclasses.replace(cfg, base=str(again)))
+    assert same.base_id == orc.base_id == knowledge.tree_hash(params)[:16]
+    assert same.evaluate("S13", seed=0) == json.loads(json.dumps(row))
+    other = tmp_path / "base_other"
+    checkpoint.save(other, {"params": jax.tree.map(lambda x: x + 1.0, params)},
+                    kind=pretrain.KIND, config={"policy": dataclasses.asdict(pc),
+                                                "pretrain": dataclasses.asdict(pre)})
+    assert oracle.Oracle(dataclasses.replace(cfg, base=str(other))).base_id != orc.base_id
