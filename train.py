@@ -284,6 +284,29 @@ def prepare_inputs(preset: str, skills) -> tuple[RunConfig, dict]:
     return cfg, demos
 
 
+def oracle_benchmark_parser(doc: str, skills: list[str]):
+    """The command line shared by the benchmarks on `demo_oracle`'s cached LoRAs: `--skills`,
+    `--seeds`, `--episodes`, `--out` (the oracle's cache) and `--out-json`; a benchmark adds
+    its own options, then parses with `parse_oracle_benchmark`."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=doc,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--skills", nargs="+", default=list(skills))
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--out", default="runs/oracle_demo", help="the oracle's cache directory")
+    ap.add_argument("--out-json", default=None, help="also write the summary and rows here")
+    return ap
+
+
+def parse_oracle_benchmark(ap, argv=None):
+    args = ap.parse_args(argv)
+    if args.episodes < 1:
+        ap.error("--episodes must be positive")
+    return args
+
+
 def demo_oracle(skills, **overrides):
     """The per-skill oracle (`sc_jax.oracle.Oracle`) at the `demo` preset's data size and
     optimisation over `skills`, from `prepare_inputs`; `overrides`: other `OracleConfig`

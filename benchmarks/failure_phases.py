@@ -42,7 +42,6 @@ tolerance need not be met); its own `timed_out` shows which.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -174,17 +173,11 @@ def shares(values, n: int) -> list[float]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--skills", nargs="+", default=[f"S{i}" for i in range(1, 17)])
-    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
-    ap.add_argument("--episodes", type=int, default=200)
-    ap.add_argument("--out", default="runs/oracle_demo", help="the oracle's cache directory")
-    ap.add_argument("--out-json", default=None, help="also write the summary and rows here")
+    import train
+
+    ap = train.oracle_benchmark_parser(__doc__, [f"S{i}" for i in range(1, 17)])
     ap.add_argument("--report", default=None, help="also write a markdown table here")
-    args = ap.parse_args()
-    if args.episodes < 1:
-        ap.error("--episodes must be positive")
+    args = train.parse_oracle_benchmark(ap)
 
     from sc_jax import runtime
 
@@ -193,7 +186,6 @@ def main() -> None:
     import numpy as np
 
     import tasks
-    import train
     from sc_jax import agent
     from sc_jax.oracle import episode_key
     from tasks import runner

@@ -15,7 +15,6 @@ seed), then a summary JSON object (`--out-json` also writes it with the rows).
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -24,16 +23,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--skills", nargs="+", default=["S2", "S3", "S8", "S13"])
-    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
-    ap.add_argument("--episodes", type=int, default=200)
-    ap.add_argument("--out", default="runs/oracle_demo", help="the oracle's cache directory")
-    ap.add_argument("--out-json", default=None, help="also write the summary and rows here")
-    args = ap.parse_args()
-    if args.episodes < 1:
-        ap.error("--episodes must be positive")
+    import train
+
+    ap = train.oracle_benchmark_parser(__doc__, ["S2", "S3", "S8", "S13"])
+    args = train.parse_oracle_benchmark(ap)
 
     from sc_jax import runtime
 
@@ -42,7 +35,6 @@ def main() -> None:
     import numpy as np
 
     import tasks
-    import train
     from sc_jax.oracle import episode_key
     from tasks import runner
 

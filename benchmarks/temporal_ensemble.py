@@ -43,18 +43,12 @@ def _mode(text: str) -> float | None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--skills", nargs="+", default=["S3", "S5", "S13"])
-    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
+    import train
+
+    ap = train.oracle_benchmark_parser(__doc__, ["S3", "S5", "S13"])
     ap.add_argument("--modes", nargs="+", type=_mode, default=[None, 0.0, -0.5],
                     help="'rh' (receding horizon) or an ensembling decay m")
-    ap.add_argument("--episodes", type=int, default=200)
-    ap.add_argument("--out", default="runs/oracle_demo", help="the oracle's cache directory")
-    ap.add_argument("--out-json", default=None, help="also write the summary and rows here")
-    args = ap.parse_args()
-    if args.episodes < 1:
-        ap.error("--episodes must be positive")
+    args = train.parse_oracle_benchmark(ap)
 
     from sc_jax import runtime
 
@@ -62,7 +56,6 @@ def main() -> None:
     import numpy as np
 
     import tasks
-    import train
     from sc_jax import agent
     from sc_jax.oracle import episode_key
     from tasks import runner
