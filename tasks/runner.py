@@ -140,16 +140,15 @@ def phase_observer(env: SkillEnv) -> Policy:
     `follow`-based phase the distance from the TCP to the phase's waypoint, exact below
     `max_dpos` (6 cm) per axis and a lower bound beyond (the action is clipped). For skills
     whose expert carry has a `phase` (every skill's expert)."""
-    def init(params, context, state):
-        return env.expert_init(state, context["variation"])
+    expert = expert_policy(env)
 
     def apply(params, context, carry, state, key):
-        action, new = env.expert(state, carry, context["variation"])
+        action, new = expert.apply(params, context, carry, state, key)
         reach = jnp.linalg.norm(action[:3]) * env.embodiment.max_dpos
         report = jnp.zeros((5,), jnp.float32).at[0].set(new["phase"].astype(jnp.float32))
         return report.at[1].set(reach), new
 
-    return Policy(init, apply, f"phase_observer/{env.skill_id}")
+    return Policy(expert.init, apply, f"phase_observer/{env.skill_id}")
 
 
 def _no_carry(params, context, state):
