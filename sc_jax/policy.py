@@ -51,6 +51,8 @@ HEAD = "head"  # the action head's adapter, kept in the last layer's dict (see `
 ACTION_DIM = 5
 GRIP = 4
 TEXT_DIM = 384
+DECODE_MODES = ("mean", "argmax", "local")
+LOCAL_WINDOW = 6  # bins either side of the argmax that the "local" decoding averages over
 
 
 @dataclass(frozen=True)
@@ -75,14 +77,15 @@ class PolicyConfig:
     trace_scale: float = 0.03  # m per unit of the trace head's output (≈ one action step)
     layer_norm_eps: float = 1e-5
     label_sigma: float = 2.0  # σ (in bins) of the Gaussian soft action labels; 0: one-hot
-    decode: str = "mean"  # action from the bin distribution: "mean" or "argmax"
+    decode: str = "mean"  # action from the bin distribution: "mean", "argmax" or "local"
     adapt_head: bool = True  # a LoRA on the action head too (in the last layer's adapter dict)
 
     def __post_init__(self):
         if self.d_model % self.num_heads:
             raise ValueError(f"d_model {self.d_model} is not divisible by {self.num_heads} heads")
-        if self.decode not in ("mean", "argmax"):
-            raise ValueError(f"PolicyConfig.decode must be 'mean' or 'argmax', not {self.decode!r}")
+        if self.decode not in DECODE_MODES:
+            raise ValueError(f"PolicyConfig.decode must be one of {DECODE_MODES}, "
+                             f"not {self.decode!r}")
         if self.label_sigma < 0:
             raise ValueError(f"PolicyConfig.label_sigma must be ≥ 0, got {self.label_sigma}")
         for f in ("d_model", "num_layers", "num_heads", "mlp_dim", "chunk", "num_bins"):
@@ -413,13 +416,33 @@ def mean_actions(logits: jax.Array) -> jax.Array:
     return a.at[..., GRIP].set(jnp.where(a[..., GRIP] > 0, 1.0, -1.0))
 
 
+def local_mean_actions(logits: jax.Array, window: int = LOCAL_WINDOW) -> jax.Array:
+    """The mean action chunk `[..., chunk, 5]` of the most likely mode: bin centres weighted by
+    their softmax probabilities over the `window` bins either side of each distribution's
+    argmax only (renormalised); the grip snapped to ±1 as in `decode`.
+
+    Between `greedy_actions` (a bin centre: quantised) and `mean_actions` (which averages two
+    modes into an action that neither demonstration took, e.g. between two look-alike objects):
+    sub-bin precision within one mode. The default window, 6 bins, is 3σ of the soft labels
+    (`PolicyConfig.label_sigma` = 2), the width of one demonstrated action's label."""
+    nb = logits.shape[-1]
+    p = jax.nn.softmax(logits, axis=-1)
+    top = jnp.argmax(logits, axis=-1)[..., None]
+    near = jnp.abs(jnp.arange(nb) - top) <= window
+    w = jnp.where(near, p, 0.0)
+    a = jnp.sum(w * bin_centres(nb), axis=-1) / jnp.sum(w, axis=-1)
+    return a.at[..., GRIP].set(jnp.where(a[..., GRIP] > 0, 1.0, -1.0))
+
+
 def decode_logits(logits: jax.Array, mode: str = "mean") -> jax.Array:
-    """Actions from logits by `PolicyConfig.decode`: `"mean"` or `"argmax"`."""
+    """Actions from logits by `PolicyConfig.decode`: `"mean"`, `"argmax"` or `"local"`."""
     if mode == "mean":
         return mean_actions(logits)
     if mode == "argmax":
         return greedy_actions(logits)
-    raise ValueError(f"decode must be 'mean' or 'argmax', not {mode!r}")
+    if mode == "local":
+        return local_mean_actions(logits)
+    raise ValueError(f"decode must be one of {DECODE_MODES}, not {mode!r}")
 
 
 def soft_labels(actions: jax.Array, num_bins: int, sigma: float) -> jax.Array:

@@ -375,6 +375,34 @@ def test_mean_decoding_is_the_expected_bin_centre():
         P.decode_logits(logits, "sample")
 
 
+def test_local_decoding_averages_the_argmax_mode_only():
+    # NumPy reference: softmax, then the probability-weighted centre of the bins within
+    # LOCAL_WINDOW of the argmax (renormalised), the grip snapped by the sign.
+    nb, w = 64, P.LOCAL_WINDOW
+    logits = np.asarray(jax.random.normal(jax.random.key(7), (3, 2, 5, nb)))
+    p = np.exp(logits - logits.max(-1, keepdims=True))
+    p /= p.sum(-1, keepdims=True)
+    centres = -1 + (np.arange(nb) + 0.5) * 2 / nb
+    near = np.abs(np.arange(nb) - logits.argmax(-1)[..., None]) <= w
+    ref = (p * near * centres).sum(-1) / (p * near).sum(-1)
+    got = np.asarray(P.decode_logits(jnp.asarray(logits), "local"))
+    np.testing.assert_allclose(got[..., :4], ref[..., :4], atol=1e-6)
+    np.testing.assert_array_equal(got[..., 4], np.where(ref[..., 4] > 0, 1.0, -1.0))
+
+    # Two equal-width modes, the right one taller: the mean lands between them, "local" at
+    # the taller mode's centre (by symmetry: bin 48's centre), "argmax" on its peak bin.
+    x = np.full((nb,), -30.0)
+    x[14:19] = [0.0, 1.0, 2.0, 1.0, 0.0]  # mode at bin 16
+    x[46:51] = [0.5, 1.5, 2.5, 1.5, 0.5]  # mode at bin 48
+    lg = jnp.asarray(np.broadcast_to(x, (5, nb)))
+    assert abs(float(P.decode_logits(lg, "local")[0]) - centres[48]) < 1e-6
+    assert abs(float(P.decode_logits(lg, "argmax")[0]) - centres[48]) < 1e-6
+    mean = float(P.decode_logits(lg, "mean")[0])
+    assert centres[16] + 0.1 < mean < centres[48] - 0.1
+    with pytest.raises(ValueError, match="decode"):
+        P.PolicyConfig(decode="median")
+
+
 def test_flops_count_matches_a_hand_count_for_tiny():
     # tiny: d 32, mlp 64, 14 tokens, 2 layers, chunk 4, 32 bins; proprio 11 (tasks.obs).
     d, m, t = 32, 64, 14
