@@ -103,9 +103,13 @@ def presets() -> dict:
     # The demo departs from the paper's training hyper-parameters (lr 1e-4, 4 epochs, batch
     # 128, tuned for a 7B backbone and 800 demos): this small policy, on 100 / 50 demos, needs
     # far more optimiser steps — lr 1e-3, batch 32, 10 epochs (see reports/oracle.md).
+    # It probes the never-trained S17/S18 after stages 8 and 16 only (the last probe is also
+    # the final evaluation's): every probe costs ~40 s per method of the ≤ 30-min budget, and
+    # SkillsCrafter's S18 scored the same at stages 4, 8 and 12 in every run so far
+    # (reports/demo_results.md). S17/S18's SR_gt (their best probe) can only fall by it.
     demo = dataclasses.replace(
         paper, run="runs/demo", data=DataConfig(sim_episodes=100, real_episodes=50),
-        pretrain=PRE["demo"], open_world_every=4,
+        pretrain=PRE["demo"], open_world_every=8,
         train=TrainConfig(lr=1e-3, epochs=10, batch_size=32))
     tiny = dataclasses.replace(  # CI: two skills, tiny everything
         paper, run="runs/tiny", stream=("S13", "S1"), episodes=16, open_world_every=2,
