@@ -16,7 +16,8 @@ favours the newest).
 `--decodes` turns each action-bin distribution into an action (`PolicyConfig.decode`): `mean`
 (the policy's default: the expected bin centre), `argmax` (the most likely bin's centre, RT-2's
 token) or `local` (the expected centre within `policy.LOCAL_WINDOW` bins of the argmax: one
-mode's mean, where `mean` averages two, e.g. the ways to two look-alike objects). Every mode runs
+mode's mean, where `mean` averages two, e.g. the ways to two look-alike objects) or `hybrid`
+(`local` for the arm, `mean`'s grip). Every mode runs
 with every decoding; the baseline of the differences is `rh` with the first decoding given.
 
 Each mode is evaluated on the same cached per-skill oracle LoRA (`Oracle.adapter`, trained at
@@ -56,7 +57,8 @@ def main() -> None:
     ap = train.oracle_benchmark_parser(__doc__, ["S3", "S5", "S13"])
     ap.add_argument("--modes", nargs="+", type=_mode, default=[None, 0.0, -0.5],
                     help="'rh' (receding horizon) or an ensembling decay m")
-    ap.add_argument("--decodes", nargs="+", choices=("mean", "argmax", "local"), default=None,
+    ap.add_argument("--decodes", nargs="+", default=None,
+                    choices=("mean", "argmax", "local", "hybrid"),
                     help="action-bin decodings (default: the base policy's own)")
     args = train.parse_oracle_benchmark(ap)
 

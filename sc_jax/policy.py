@@ -51,7 +51,7 @@ HEAD = "head"  # the action head's adapter, kept in the last layer's dict (see `
 ACTION_DIM = 5
 GRIP = 4
 TEXT_DIM = 384
-DECODE_MODES = ("mean", "argmax", "local")
+DECODE_MODES = ("mean", "argmax", "local", "hybrid")
 LOCAL_WINDOW = 6  # bins either side of the argmax that the "local" decoding averages over
 
 
@@ -77,7 +77,7 @@ class PolicyConfig:
     trace_scale: float = 0.03  # m per unit of the trace head's output (≈ one action step)
     layer_norm_eps: float = 1e-5
     label_sigma: float = 2.0  # σ (in bins) of the Gaussian soft action labels; 0: one-hot
-    decode: str = "mean"  # action from the bin distribution: "mean", "argmax" or "local"
+    decode: str = "mean"  # action from the bin distribution: one of DECODE_MODES
     adapt_head: bool = True  # a LoRA on the action head too (in the last layer's adapter dict)
 
     def __post_init__(self):
@@ -434,14 +434,23 @@ def local_mean_actions(logits: jax.Array, window: int = LOCAL_WINDOW) -> jax.Arr
     return a.at[..., GRIP].set(jnp.where(a[..., GRIP] > 0, 1.0, -1.0))
 
 
+def hybrid_actions(logits: jax.Array) -> jax.Array:
+    """`local_mean_actions` for the arm's dimensions, `mean_actions`' grip: whether to close
+    is decided by the sign of the expectation over all bins, not by the argmax's mode (where a
+    closing mass spread over several bins near +1 can lose to a sharper opening peak)."""
+    return local_mean_actions(logits).at[..., GRIP].set(mean_actions(logits)[..., GRIP])
+
+
 def decode_logits(logits: jax.Array, mode: str = "mean") -> jax.Array:
-    """Actions from logits by `PolicyConfig.decode`: `"mean"`, `"argmax"` or `"local"`."""
+    """Actions from logits by `PolicyConfig.decode` (one of `DECODE_MODES`)."""
     if mode == "mean":
         return mean_actions(logits)
     if mode == "argmax":
         return greedy_actions(logits)
     if mode == "local":
         return local_mean_actions(logits)
+    if mode == "hybrid":
+        return hybrid_actions(logits)
     raise ValueError(f"decode must be one of {DECODE_MODES}, not {mode!r}")
 
 

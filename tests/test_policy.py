@@ -402,6 +402,21 @@ def test_local_decoding_averages_the_argmax_mode_only():
     with pytest.raises(ValueError, match="decode"):
         P.PolicyConfig(decode="median")
 
+    # "hybrid": the arm's dimensions from the local mode, the grip from the full mean. Grip
+    # logits with a sharp opening peak at bin 0 and a larger closing mass spread over 40 bins
+    # near +1: the argmax opens, the full mean closes.
+    g = np.full((nb,), -30.0)
+    g[0] = 2.0
+    g[24:64] = 0.0  # 40·e^0 = 40 against e^2 ≈ 7.4
+    lg2 = np.array(np.broadcast_to(x, (5, nb)))
+    lg2[4] = g
+    lg2 = jnp.asarray(lg2)
+    assert float(P.decode_logits(lg2, "local")[4]) == -1.0
+    assert float(P.decode_logits(lg2, "mean")[4]) == 1.0
+    hyb = np.asarray(P.decode_logits(lg2, "hybrid"))
+    assert hyb[4] == 1.0
+    np.testing.assert_array_equal(hyb[:4], np.asarray(P.decode_logits(lg2, "local"))[:4])
+
 
 def test_flops_count_matches_a_hand_count_for_tiny():
     # tiny: d 32, mlp 64, 14 tokens, 2 layers, chunk 4, 32 bins; proprio 11 (tasks.obs).
