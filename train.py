@@ -104,7 +104,7 @@ def presets() -> dict:
     # 128, tuned for a 7B backbone and 800 demos): this small policy, on 100 / 50 demos, needs
     # far more optimiser steps — lr 1e-3, batch 32, 10 epochs (see reports/oracle.md).
     # It probes the never-trained S17/S18 after stages 8 and 16 only (the last probe is also
-    # the final evaluation's): every probe costs ~40 s per method of the ≤ 30-min budget, and
+    # the final evaluation's): a probe cost SkillsCrafter 33-48 s of the ≤ 30-min budget, and
     # SkillsCrafter's S18 scored the same at stages 4, 8 and 12 in every run so far
     # (reports/demo_results.md). S17/S18's SR_gt (their best probe) can only fall by it.
     demo = dataclasses.replace(
