@@ -15,10 +15,10 @@ favours the newest).
 
 `--decodes` turns each action-bin distribution into an action (`PolicyConfig.decode`): `mean`
 (the policy's default: the expected bin centre), `argmax` (the most likely bin's centre, RT-2's
-token) or `local` (the expected centre within `policy.LOCAL_WINDOW` bins of the argmax: one
+token), `local` (the expected centre within `policy.LOCAL_WINDOW` bins of the argmax: one
 mode's mean, where `mean` averages two, e.g. the ways to two look-alike objects) or `hybrid`
-(`local` for the arm, `mean`'s grip). Every mode runs
-with every decoding; the baseline of the differences is `rh` with the first decoding given.
+(`local` for the arm, `mean`'s grip). Every mode runs with every decoding; the baseline of the
+differences is `rh` with the first decoding given.
 
 Each mode is evaluated on the same cached per-skill oracle LoRA (`Oracle.adapter`, trained at
 the `demo` preset's data size and optimisation in `--out`) and the oracle's 200 held-out-phrasing
@@ -58,7 +58,7 @@ def main() -> None:
     ap.add_argument("--modes", nargs="+", type=_mode, default=[None, 0.0, -0.5],
                     help="'rh' (receding horizon) or an ensembling decay m")
     ap.add_argument("--decodes", nargs="+", default=None,
-                    choices=("mean", "argmax", "local", "hybrid"),
+                    choices=("mean", "argmax", "local", "hybrid"),  # policy.DECODE_MODES
                     help="action-bin decodings (default: the base policy's own)")
     args = train.parse_oracle_benchmark(ap)
 
