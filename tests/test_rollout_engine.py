@@ -5,9 +5,11 @@ policy's init and act), so that a skill's expert and agent rollouts share its MJ
 `engine="fused"` runs the whole rollout as one `while_loop` program, as before 2026-12-19.
 For scripted policies both give the same numbers bit for bit — success, lengths, divergence
 flags and recorded trajectories — with episodes that end before the horizon (held while the
-others run) and episodes cut by it, and under DART noise. The DART case compiles at the
-default XLA level, the one its users run: at backend level 0 (`FAST_COMPILE`) the noisy sum
-rounds differently in the two engines (measured on S13: one ulp from step 24 on).
+others run) and episodes cut by it, and under DART noise. These cases compile at the
+default XLA level, the one their users run: at backend level 0 (`FAST_COMPILE`) the two
+engines round differently on some CPUs (measured on S13: the DART sum one ulp apart from step 24
+on, on an AVX-512 EPYC; the zero and random modes, 53 of 143360 recorded values ≤ 3.6e-7
+apart, on an AVX2 EPYC).
 
 A learned policy's actions are not bit-identical between the engines: inside the fused
 engine's `while_loop` XLA compiles the policy differently (rounding-level differences, which
@@ -71,11 +73,11 @@ def test_expert_with_dart_noise_recorded(setup):
 
 def test_expert_zero_and_random_per_episode(setup):
     """The three scripted modes side by side (the random one draws from each step's key, so
-    the keys must be threaded alike), at XLA backend level 0."""
+    the keys must be threaded alike), at the default XLA level (see the module docstring)."""
     env, ep = setup
     ctx = {"variation": jnp.asarray(ep.variation),
            "mode": jnp.asarray(np.arange(N) % 3, jnp.int32)}
-    a, b = _both(env, ep, runner.scripted_policy(env), ctx, options=runner.FAST_COMPILE)
+    a, b = _both(env, ep, runner.scripted_policy(env), ctx)
     _assert_same(a, b)
     assert (a.length < HORIZON).any() and (a.length == HORIZON).any(), a.length
 

@@ -314,10 +314,11 @@ def test_demonstrations_are_reused_only_if_made_as_configured():
     # The presets' hashes: the action-noise option at its default left those of earlier runs
     # as they were (ec33468); the generation batch's new default (256 → 200, 2026-12-19)
     # changes the demonstrations' rounding, so the `demo` and `paper` hashes changed (`tiny`
-    # sets its own batch): a run made before is not resumed on other data.
+    # sets its own batch): a run made before is not resumed on other data. `demo`'s changed
+    # again with its S17/S18 probes after stages 8 and 16 only (29624ab).
     presets = train_mod.presets()
     assert {k: train_mod.stream_hash(v[1]) for k, v in presets.items()} == {
-        "demo": "1a53bfbc2d01d70f", "paper": "8d2f4db32aa1323f", "tiny": "b248f1ca69fcba70"}
+        "demo": "c491a8d7970f2536", "paper": "8d2f4db32aa1323f", "tiny": "b248f1ca69fcba70"}
     demo = presets["demo"][1]
     assert train_mod.stream_hash(dataclasses.replace(
         demo, data=dataclasses.replace(demo.data, action_noise=0.2))) != "7d8e0b24aa05457f"

@@ -274,11 +274,13 @@ def test_phase_observer_follows_the_expert_plan_by_its_timeouts_on_a_still_arm(e
     np.testing.assert_array_equal(phase, np.broadcast_to(want, (n, steps)))
     np.testing.assert_array_equal(res.trajectory["action"][..., 2:], 0.0)
     assert not res.success.any()
-    # `reach`, the distance to the phase's waypoint: the arm holds and the dolls stand, so it
-    # stays put within a phase (UR5's latency makes the first step differ), and the still arm
-    # is never within waypoint 0's tolerance of 3 cm (it would have left phase 0 early)
+    # `reach`, the distance to the phase's waypoint: once the scene is still it stays put
+    # within a phase, and the still arm is never within waypoint 0's tolerance of 3 cm (it
+    # would have left phase 0 early). Phase 0 is not checked for constancy: the scene can
+    # settle in it (on a 2-core AVX2 EPYC a doll of episode 1 moved its waypoint by 2.5 cm
+    # between steps 30 and 45, float rounding in the contacts; on the AVX-512 one it did not).
     reach = res.trajectory["action"][..., 1]
-    for lo, hi in ((1, 59), (60, 99), (100, steps)):
+    for lo, hi in ((60, 99), (100, steps)):
         np.testing.assert_allclose(reach[:, lo:hi], reach[:, lo:lo + 1].repeat(hi - lo, 1),
                                    atol=2e-3)
     assert np.all(reach[:, 1:59] > 0.03), reach[:, 1]
