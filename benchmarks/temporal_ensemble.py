@@ -53,12 +53,12 @@ def _mode(text: str) -> float | None:
 
 def main() -> None:
     import train
+    from sc_jax.policy import DECODE_MODES  # imports JAX without starting its backend
 
     ap = train.oracle_benchmark_parser(__doc__, ["S3", "S5", "S13"])
     ap.add_argument("--modes", nargs="+", type=_mode, default=[None, 0.0, -0.5],
                     help="'rh' (receding horizon) or an ensembling decay m")
-    ap.add_argument("--decodes", nargs="+", default=None,
-                    choices=("mean", "argmax", "local", "hybrid"),  # policy.DECODE_MODES
+    ap.add_argument("--decodes", nargs="+", default=None, choices=DECODE_MODES,
                     help="action-bin decodings (default: the base policy's own)")
     args = train.parse_oracle_benchmark(ap)
 
