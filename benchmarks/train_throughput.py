@@ -44,7 +44,10 @@ from tasks import obs as obs_lib
 CAPACITY = 8192
 
 
-def synthetic_samples(config: policy_lib.PolicyConfig, n: int = CAPACITY) -> training.Samples:
+def synthetic_samples(config: policy_lib.PolicyConfig, n: int = CAPACITY,
+                      slots: int = obs_lib.MAX_OBJECTS) -> training.Samples:
+    """`n` random samples with 4 objects each, kept in `slots` object slots (default all 8,
+    the most tokens a sample has: a skill with 4 objects trains on 4, `training.to_device`)."""
     rng = np.random.default_rng(0)
     mask = (np.arange(obs_lib.MAX_OBJECTS) < 4).astype(np.float32)[None].repeat(n, 0)
     host = {
@@ -59,7 +62,7 @@ def synthetic_samples(config: policy_lib.PolicyConfig, n: int = CAPACITY) -> tra
         "trace": np.zeros((n, config.chunk, 3), np.float32),
         "trace_valid": np.ones((n, config.chunk), np.float32),
     }
-    return training.to_device(host, capacity=n)
+    return training.to_device(host, capacity=n, slots=slots)
 
 
 # ----- the same forward pass in plain jax.numpy ----------------------------------------------

@@ -19,7 +19,11 @@ C, …; the first round warms up):
   the device time in the all-reduce and its rendezvous);
 - `plain` / `plain_merged`: the forward written in plain `jax.numpy` (`train_throughput.
   plain_apply`), with the low-rank term added as `s·(x Aᵀ) Bᵀ` or folded into the kernel
-  (`W + s·AᵀBᵀ`, one product per adapted map); `plain_merged` is compared with `plain`.
+  (`W + s·AᵀBᵀ`, one product per adapted map); `plain_merged` is compared with `plain`;
+- `ndtr_labels`: the soft labels through `jax.scipy.stats.norm.cdf` (erf and erfc, selected),
+  as `policy.soft_labels` computed them until 2026-12-21 (now Φ from erf alone);
+- `slots4`: the same samples (4 objects each) in 4 object slots instead of 8, as
+  `training.to_device` now keeps them for a skill with 4 objects (fewer tokens per sample).
 
 Prints one JSON object: per variant its median samples/s, the ratio to its baseline, and the
 largest difference of its per-step NLL from the baseline's over the epoch (0: the same
@@ -80,9 +84,26 @@ def one_psum_epoch(cfg, optimizer, batch_size: int, mesh):
     return jax.jit(epoch)
 
 
+def ndtr_soft_labels(actions, num_bins: int, sigma: float):
+    """`policy.soft_labels` as it was until 2026-12-21: Φ by `jax.scipy.stats.norm.cdf`."""
+    if sigma == 0:
+        return jax.nn.one_hot(policy_lib.discretize(actions, num_bins), num_bins)
+    edges = -1.0 + jnp.arange(num_bins + 1) * (2.0 / num_bins)
+    edges = edges.at[0].set(-jnp.inf).at[-1].set(jnp.inf)
+    a = jnp.clip(actions, -1.0, 1.0)[..., None]
+    cdf = jax.scipy.stats.norm.cdf((edges - a) / (sigma * 2.0 / num_bins))
+    return cdf[..., 1:] - cdf[..., :-1]
+
+
 def main() -> None:
     runtime.configure()
-    from train_throughput import CAPACITY, lora_problem, plain_lora_loss, problem_parser
+    from train_throughput import (
+        CAPACITY,
+        lora_problem,
+        plain_lora_loss,
+        problem_parser,
+        synthetic_samples,
+    )
 
     ap = problem_parser(__doc__)
     ap.add_argument("--repeats", type=int, default=8)
@@ -92,9 +113,21 @@ def main() -> None:
     state = training.init_state(adapters, opt)
     key = jax.random.key(0)
 
-    def lowered(loss):
+    data4 = synthetic_samples(cfg, slots=4)
+    inputs = {"slots4": data4}  # the variants that train on other inputs than `data`
+
+    def lowered(loss, samples=data):
         return training.make_train_epoch(loss, opt, args.batch, mesh=mesh,
-                                         donate=False).lower(state, params, data, key)
+                                         donate=False).lower(state, params, samples, key)
+
+    def ndtr_lowered():
+        # The labels are a trace-time global of `policy.action_nll`: swapped while tracing.
+        current = policy_lib.soft_labels
+        policy_lib.soft_labels = ndtr_soft_labels
+        try:
+            return lowered(training.bc_loss(cfg))
+        finally:
+            policy_lib.soft_labels = current
 
     default = lowered(training.bc_loss(cfg))
     compiled = {
@@ -106,6 +139,8 @@ def main() -> None:
             state, params, data, key).compile(),
         "plain": lowered(plain_lora_loss(cfg)).compile(),
         "plain_merged": lowered(plain_lora_loss(cfg, merge=True)).compile(),
+        "ndtr_labels": ndtr_lowered().compile(),
+        "slots4": lowered(training.bc_loss(cfg), data4).compile(),
     }
     baseline = {k: "default" for k in compiled} | {"plain_merged": "plain"}
     times = {k: [] for k in compiled}
@@ -113,7 +148,8 @@ def main() -> None:
     for r in range(args.repeats + 1):
         for name, exe in compiled.items():
             t0 = time.perf_counter()
-            _, metrics = jax.block_until_ready(exe(state, params, data, key))
+            _, metrics = jax.block_until_ready(exe(state, params, inputs.get(name, data),
+                                                   key))
             if r:
                 times[name].append(time.perf_counter() - t0)
             nll[name] = np.asarray(metrics["nll"])

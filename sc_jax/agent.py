@@ -110,7 +110,8 @@ def _receding_agent(config: policy_lib.PolicyConfig, replan_every: int) -> runne
         step = jnp.where(replan, 0, carry["step"])
         return chunk[step], {"chunk": chunk, "step": step + 1}
 
-    return runner.Policy(init, apply, f"agent/{config!r}/{replan_every}", obs_only=True)
+    return runner.Policy(init, apply, f"agent/{config!r}/{replan_every}", obs_only=True,
+                         scene_slots=True)
 
 
 @functools.cache
@@ -135,7 +136,8 @@ def _ensemble_agent(config: policy_lib.PolicyConfig, decay: float) -> runner.Pol
         action = jnp.einsum("j,ja->a", w, buf[age, age]) / jnp.sum(w)
         return action, {"buf": buf, "count": count}
 
-    return runner.Policy(init, apply, f"agent/{config!r}/ensemble{decay!r}", obs_only=True)
+    return runner.Policy(init, apply, f"agent/{config!r}/ensemble{decay!r}", obs_only=True,
+                         scene_slots=True)
 
 
 def instruction_context(encoder: text_lib.TextEncoder, embodiment: str):

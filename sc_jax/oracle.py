@@ -143,8 +143,9 @@ class Oracle:
 
     def share_shapes(self, skills: list[str]) -> dict[str, int] | None:
         """Pad every skill's training set to one shape, the largest of `skills`' (those with
-        demonstrations; `methods.base.stream_shapes`), so that one compiled epoch serves them
-        all. The trained adapters are the same bit for bit (`tests/test_training.py`)."""
+        demonstrations; `methods.base.stream_shapes`), so that one compiled epoch serves all
+        the skills of an object-slot count. The trained adapters are the same bit for bit
+        (`tests/test_training.py`)."""
         from sc_jax.methods import base
         from tasks import dataset
 
@@ -458,7 +459,7 @@ def main(argv: list[str] | None = None) -> int:
     if not cfg.seeds:
         print("error: --seeds needs at least one seed", file=sys.stderr)
         return 2
-    oracle.share_shapes(skills)  # one compiled epoch for every skill
+    oracle.share_shapes(skills)  # one compiled epoch per object-slot count (4 or 8)
     legacy = sorted(p.parent.name for p in Path(cfg.out).glob("S*/eval.json"))
     if legacy:
         print(f"[oracle] {cfg.out} holds caches of the earlier single-seed layout "

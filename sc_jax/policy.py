@@ -360,9 +360,16 @@ def apply(
     spec = obs_lib.spec()
     single = instruction.ndim == 1
     lead = () if single else instruction.shape[:1]
+    # Any number of object slots 1 … MAX_OBJECTS: the policy is invariant to the padding slots
+    # (masked out of attention and of the hidden means), so callers may cut them off
+    # (`obs_lib.trim_slots`): fewer tokens, the same outputs up to rounding.
+    slots = obs["objects"].shape[-2] if obs["objects"].ndim >= 2 else 0
+    if not 1 <= slots <= spec["objects"][0]:
+        raise ValueError(f"obs['objects'] has {slots} slots; the policy reads 1 … "
+                         f"{spec['objects'][0]}")
     chex.assert_shape([obs["proprio"], obs["objects"], obs["mask"], instruction],
-                      [lead + spec["proprio"], lead + spec["objects"], lead + spec["mask"],
-                       lead + (config.text_dim,)])
+                      [lead + spec["proprio"], lead + (slots,) + spec["objects"][1:],
+                       lead + (slots,), lead + (config.text_dim,)])
     if steps is not None and not 1 <= steps <= config.chunk:
         raise ValueError(f"steps must be in 1..{config.chunk} (the chunk z), got {steps}")
     if adapters is not None and len(adapters) != config.num_layers:
@@ -468,8 +475,14 @@ def soft_labels(actions: jax.Array, num_bins: int, sigma: float) -> jax.Array:
     edges = -1.0 + jnp.arange(num_bins + 1) * (2.0 / num_bins)
     edges = edges.at[0].set(-jnp.inf).at[-1].set(jnp.inf)
     a = jnp.clip(actions, -1.0, 1.0)[..., None]
-    cdf = jax.scipy.stats.norm.cdf((edges - a) / (sigma * 2.0 / num_bins))
-    return cdf[..., 1:] - cdf[..., :-1]
+    # Φ(x) = (1 + erf(x/√2)) / 2, not `jax.scipy.stats.norm.cdf`: that one evaluates erf and
+    # erfc and selects; a LoRA epoch ran 1.066× as fast with this (`benchmarks/
+    # train_variants.py`, `ndtr_labels`; `reports/train_variants.json`). Here Φ's far tails
+    # round to 0 or 1: the labels differ from the exact histogram by ≤ 2.4e-7 (two float32
+    # ulps near 1).
+    x = (edges - a) * (1.0 / (sigma * 2.0 / num_bins * math.sqrt(2.0)))
+    cdf = 0.5 * (1.0 + jax.lax.erf(x))
+    return jnp.maximum(cdf[..., 1:] - cdf[..., :-1], 0.0)  # rounding: no mass < 0
 
 
 def action_nll(logits: jax.Array, actions: jax.Array, valid: jax.Array,

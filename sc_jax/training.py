@@ -14,7 +14,9 @@ Fixed shapes: a `Samples` set is padded to a `capacity` (a power of two ≥ 1024
 default), and the scan runs `capacity // batch_size` steps of which only the first
 `ceil(count / batch_size)` update (`lax.cond`; the others cost nothing), so every skill whose
 sample count falls in the same bucket reuses one compiled epoch. Padded samples have weight 0.
-The minibatch is sharded over the host devices (`jax.sharding`) when that divides it.
+The object slots are cut to the ones the skill's objects fill (`to_device`, bucketed to 1, 2, 4
+or 8): the policy masks padded slots out, so only the work changes. The minibatch is sharded
+over the host devices (`jax.sharding`) when that divides it.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from jax.sharding import PartitionSpec as P
 
 from sc_jax import policy as policy_lib
 from sc_jax import text as text_lib
+from tasks import obs as obs_lib
 
 MIN_CAPACITY = 1024
 
@@ -63,8 +66,8 @@ class Samples:
     """
 
     proprio: jax.Array  # [N, 12]
-    objects: jax.Array  # [N, MAX_OBJECTS, OBJECT_DIM]
-    mask: jax.Array  # [N, MAX_OBJECTS]
+    objects: jax.Array  # [N, S, OBJECT_DIM]: S ≤ MAX_OBJECTS slots (`to_device`'s `slots`)
+    mask: jax.Array  # [N, S]
     instruction: jax.Array  # [N] int32 row of `embeddings`
     embeddings: jax.Array  # [M, text_dim] templated-instruction embeddings
     actions: jax.Array  # [N, z, 5]
@@ -152,8 +155,15 @@ def bucket(n: int, minimum: int = MIN_CAPACITY) -> int:
     return max(minimum, 1 << max(0, math.ceil(math.log2(max(n, 1)))))
 
 
+def used_slots(mask: np.ndarray) -> int:
+    """1 + the last object slot that holds a real object in any row of `mask [N, S]` (0: none)."""
+    used = np.flatnonzero(np.any(np.asarray(mask) > 0, axis=0))
+    return int(used[-1]) + 1 if used.size else 0
+
+
 def to_device(host: dict[str, np.ndarray], capacity: int | None = None,
-              table_rows: int | None = None, sharding: NamedSharding | None = None) -> Samples:
+              table_rows: int | None = None, sharding: NamedSharding | None = None,
+              slots: int | None = None) -> Samples:
     """Pad host arrays (`host_samples`) to `capacity` rows and put them on device(s).
 
     Args:
@@ -161,7 +171,18 @@ def to_device(host: dict[str, np.ndarray], capacity: int | None = None,
       capacity: padded sample count (default `bucket(count)`); must be ≥ the count.
       table_rows: padded instruction-table rows (default `bucket(M, 16)`).
       sharding: where the arrays live (default: replicated over all local devices).
+      slots: object slots kept (default `obs.slot_bucket(used_slots(mask))`: a skill with four
+        objects trains on 4 of the 8 slots); must cover every slot holding a real object. The
+        policy masks padded slots out, so the cut changes nothing but the work: a LoRA epoch
+        on 4-object samples ran 1.24× as fast in 4 slots as in 8
+        (`benchmarks/train_variants.py`, `reports/train_variants.json`).
     """
+    used = used_slots(host["mask"])
+    slots = obs_lib.slot_bucket(used) if slots is None else slots
+    if not used <= slots <= host["mask"].shape[1]:
+        raise ValueError(f"slots {slots}: the samples hold objects in slots 0 … {used - 1} "
+                         f"of {host['mask'].shape[1]}")
+    host = {**host, "objects": host["objects"][:, :slots], "mask": host["mask"][:, :slots]}
     n = int(host["proprio"].shape[0])
     capacity = bucket(n) if capacity is None else capacity
     if capacity < n:

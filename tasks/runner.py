@@ -25,6 +25,7 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from tasks import obs as obs_lib
 from tasks.core import SkillEnv, tree_where
 
 
@@ -37,6 +38,10 @@ class Policy(NamedTuple):
     # True: the policy reads only `state.obs` (and `state.done`), as a learned policy does; its
     # programs are then given the state without `data` and `info` (fewer arguments per step).
     obs_only: bool = False
+    # True: the policy sees the scene's object slots only, `obs.trim_slots(obs,
+    # env.num_objects)`: the padding slots cut off, for a policy that masks them out anyway
+    # (fewer tokens per step). Recorded trajectories keep all MAX_OBJECTS slots.
+    scene_slots: bool = False
 
 
 class Episodes(NamedTuple):
@@ -269,6 +274,13 @@ def _env_fns(env: SkillEnv, mesh: jax.sharding.Mesh | None) -> dict[str, Callabl
     return {"reset": reset, "step": step, "noisy_step": noisy_step}
 
 
+def _policy_view(env: SkillEnv, policy: Policy, state):
+    """The state as `policy` sees it (`Policy.scene_slots`)."""
+    if not policy.scene_slots:
+        return state
+    return state.replace(obs=obs_lib.trim_slots(state.obs, env.num_objects))
+
+
 @functools.lru_cache(maxsize=64)
 def _policy_fns(env: SkillEnv, policy: Policy, record: bool,
                 mesh: jax.sharding.Mesh | None) -> dict[str, Callable]:
@@ -276,7 +288,8 @@ def _policy_fns(env: SkillEnv, policy: Policy, record: bool,
 
     def act_one(params, context, carry, state, k, t, max_steps):
         k, k_act = jax.random.split(k)
-        action, carry = policy.apply(params, context, carry, state, k_act)
+        action, carry = policy.apply(params, context, carry, _policy_view(env, policy, state),
+                                     k_act)
         label = action
         if isinstance(action, tuple):  # (executed, recorded): see `relabelled`
             action, label = action
@@ -296,8 +309,8 @@ def _policy_fns(env: SkillEnv, policy: Policy, record: bool,
         return out
 
     def init(params, context, state):
-        return _batch_constraint(jax.vmap(policy.init, (None, 0, 0))(params, context, state),
-                                 mesh)
+        return _batch_constraint(jax.vmap(policy.init, (None, 0, 0))(
+            params, context, _policy_view(env, policy, state)), mesh)
 
     def act(params, context, carry, state, k, t, max_steps):
         out = jax.vmap(act_one, (None, 0, 0, 0, 0, 0, None))(params, context, carry, state, k,
@@ -323,7 +336,7 @@ def _fused_program(env: SkillEnv, policy: Policy, max_steps: int, record: bool,
     def one(model, params, context, key, variation):
         k_reset, k_run = jax.random.split(key)
         state = env._reset(model, k_reset, variation)
-        carry = policy.init(params, context, state)
+        carry = policy.init(params, context, _policy_view(env, policy, state))
         buf = None
         if record:
             zeros = lambda x: jnp.zeros((max_steps,) + x.shape, x.dtype)  # noqa: E731
@@ -342,7 +355,8 @@ def _fused_program(env: SkillEnv, policy: Policy, max_steps: int, record: bool,
         def body(c):
             state, carry, t, k, buf = c
             k, k_act = jax.random.split(k)
-            action, carry = policy.apply(params, context, carry, state, k_act)
+            action, carry = policy.apply(params, context, carry,
+                                         _policy_view(env, policy, state), k_act)
             label = action
             if isinstance(action, tuple):  # (executed, recorded): see `relabelled`
                 action, label = action

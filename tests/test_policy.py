@@ -295,10 +295,43 @@ def test_object_slots_are_permutation_invariant_and_padding_is_ignored(setup):
                                rtol=1e-6, atol=1e-6)
 
 
+def test_cutting_padding_slots_keeps_the_outputs(setup):
+    # `obs.trim_slots` drops object slots that only pad (the training sets and the closed-loop
+    # agent do): the outputs are those of the padded observation, with adapters and gates,
+    # one sample or a batch; a cut through a real object changes them.
+    params, obs, emb = setup  # 3 real objects of 8 slots
+    ad = _random_adapters(jax.random.key(11), CFG)
+    gates = P.init_gate_nets(jax.random.key(12), CFG, inject_bias=0.5)
+    full, aux = P.apply(params, ad, gates, obs, emb, config=CFG)
+    for n in (3, 4, 7):
+        cut = P.obs_lib.trim_slots(obs, n)
+        assert cut["objects"].shape == (n, P.obs_lib.OBJECT_DIM) and cut["mask"].shape == (n,)
+        got, aux_n = P.apply(params, ad, gates, cut, emb, config=CFG)
+        np.testing.assert_allclose(got, full, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(aux_n["hidden_means"], aux["hidden_means"], rtol=0, atol=1e-5)
+        np.testing.assert_allclose(aux_n["gates"], aux["gates"], rtol=0, atol=1e-6)
+    batch = jax.tree.map(lambda *x: jnp.stack(x), obs, _obs(jax.random.key(13), n_valid=2))
+    embs = jnp.stack([emb, -emb])
+    full_b = P.apply(params, ad, gates, batch, embs, config=CFG)[0]
+    np.testing.assert_allclose(P.apply(params, ad, gates, P.obs_lib.trim_slots(batch, 3), embs,
+                                       config=CFG)[0], full_b, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(full_b[0], full, rtol=0, atol=1e-5)
+    assert np.abs(P.apply(params, ad, gates, P.obs_lib.trim_slots(obs, 2), emb,
+                          config=CFG)[0] - full).max() > 1e-3
+    with pytest.raises(ValueError, match="slots"):
+        P.obs_lib.trim_slots(obs, 0)
+    with pytest.raises(ValueError, match="slots"):
+        P.apply(params, None, None, {**obs, "objects": obs["objects"][:0],
+                                     "mask": obs["mask"][:0]}, emb, config=CFG)
+    assert [P.obs_lib.slot_bucket(n) for n in range(9)] == [1, 1, 2, 4, 4, 8, 8, 8, 8]
+
+
 def test_bad_shapes_are_rejected(setup):
     params, obs, emb = setup
     with pytest.raises(AssertionError):
         P.apply(params, None, None, obs, emb[:100], config=CFG)
+    with pytest.raises(AssertionError):  # objects and mask disagree on the slots
+        P.apply(params, None, None, {**obs, "mask": obs["mask"][:4]}, emb, config=CFG)
     with pytest.raises(ValueError, match="layers"):
         P.apply(params, P.init_adapters(jax.random.key(0), CFG)[:1], None, obs, emb, config=CFG)
     with pytest.raises(ValueError, match="divisible"):

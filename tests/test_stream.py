@@ -25,6 +25,7 @@ from sc_jax.methods import base
 from sc_jax.methods.skillscrafter import SkillsCrafter, SkillsCrafterConfig
 from sc_jax.text import TextEncoder
 from tasks import dataset
+from tasks import obs as obs_lib
 
 STREAM = ("S13", "S1")
 
@@ -584,7 +585,8 @@ def test_rollout_actions_equal_the_policy_applied_to_the_recorded_observations()
     """Inside `tasks.runner.rollout` (its step-wise engine: the agent's act program, vmapped)
     the agent acts as the policy applied to the same observations outside it — with adapters
     on, including the action head's (measured once to differ inside the fused engine's
-    while_loop when the agent used `lax.cond`)."""
+    while_loop when the agent used `lax.cond`). The agent sees S13's 4 object slots
+    (`Policy.scene_slots`); the recorded observations, applied here, keep all 8."""
     from sc_jax import agent
     from tasks import runner
 
@@ -602,6 +604,7 @@ def test_rollout_actions_equal_the_policy_applied_to_the_recorded_observations()
                              params=agent.agent_params(params, ad), context=ctx, episodes=eps,
                              record=True)
         obs, act = res.trajectory["obs"], np.asarray(res.trajectory["action"])
+        assert obs["objects"].shape[2] == obs_lib.MAX_OBJECTS > env.num_objects == 4
         for t in range(0, 12, every):
             o = jax.tree.map(lambda x, t=t: jnp.asarray(x[:, t]), obs)
             logits, _ = policy_lib.apply(params, ad, None, o, ctx["instruction"], config=pc)

@@ -73,6 +73,17 @@ def test_host_samples_and_padding():
     assert T.bucket(1) == 1024 and T.bucket(1025) == 2048 and T.bucket(3, 2) == 4
     with pytest.raises(ValueError, match="capacity"):
         T.to_device(host, capacity=4)
+    # Object slots: the demos' objects fill slots 0–1 of 8, so 2 are kept (the padding slots
+    # cut off, `obs.slot_bucket`), or as many as asked, never fewer than the objects need.
+    assert data.objects.shape == (16, 2, obs_lib.OBJECT_DIM) and data.mask.shape == (16, 2)
+    np.testing.assert_array_equal(np.asarray(data.objects[:8]), host["objects"][:, :2])
+    assert T.used_slots(host["mask"]) == 2
+    assert T.to_device(host, capacity=16, slots=8).objects.shape[1] == 8
+    with pytest.raises(ValueError, match="slots"):
+        T.to_device(host, capacity=16, slots=1)
+    late = {**host, "mask": host["mask"].copy()}
+    late["mask"][5, 4] = 1.0  # one row with an object in slot 4: slots 0–4 are kept, as 8
+    assert T.used_slots(late["mask"]) == 5 and T.to_device(late).objects.shape[1] == 8
 
 
 def _tiny_data(capacity=64, n=40, seed=0, table_rows=16):

@@ -62,7 +62,9 @@ def stream_shapes(demos: Iterable[Any]) -> dict[str, int]:
     and 32 rows): ~12 s each for SkillsCrafter, ~6 s for Seq-FT. Training is unchanged by the
     padding: the epoch's shuffle draws each row's key from its index (JAX's partitionable
     threefry), so the real samples come in the same order, and the steps past them are
-    skipped (`tests/test_training.py`).
+    skipped (`tests/test_training.py`). The object slots stay each skill's own
+    (`training.to_device`: 4 for a skill of ≤ 4 objects, else 8), so the 16 skills' stream
+    compiles its epoch twice: fewer tokens for 12 of them are worth a second compile.
     """
     demos = list(demos)
     if not demos:
