@@ -3,8 +3,10 @@
 Tokens (one sample): the instruction embedding (the text encoder's output for the SPEC §1
 template) projected to one token, one proprioception token, one token per object slot of the
 `tasks.obs` layout (padded slots masked out of attention) and `chunk` learned action-query
-tokens — `1 + 1 + MAX_OBJECTS + chunk` tokens. No positional encoding: object slots come in a
-random order per episode, so the policy is permutation-invariant over them by construction.
+tokens — `1 + 1 + S + chunk` tokens for S ≤ MAX_OBJECTS slots. No positional encoding: object
+slots come in a random order per episode, so the policy is permutation-invariant over them by
+construction, and the padding slots can be cut off (`tasks.obs.trim_slots`: the training sets
+and the closed-loop agent keep the slots a skill's objects fill, 4 for most skills).
 
 Output: logits `[chunk, 5, num_bins]` of the next z = `chunk` actions, every dimension
 discretised into 256 bins over [-1, 1] (LLARVA/RT-2-style action tokens), decoded in parallel
@@ -100,6 +102,7 @@ class PolicyConfig:
 
     @property
     def num_tokens(self) -> int:
+        """Tokens of a sample with all MAX_OBJECTS slots (the most; `flops_per_sample`)."""
         return 2 + obs_lib.MAX_OBJECTS + self.chunk
 
     def replace(self, **kw) -> PolicyConfig:
@@ -339,8 +342,8 @@ def apply(
       gates: None (g = 1), a fixed `[num_layers]` array, or `GateNets` (`w: [L, d, 2]`,
         `b: [L, 2]`) evaluated on each sample's hidden means (without adapters they change
         nothing, but `aux["gates"]` still reports them).
-      obs: `proprio [(B,) PROPRIO_DIM]`, `objects [(B,) MAX_OBJECTS, OBJECT_DIM]`,
-        `mask [(B,) MAX_OBJECTS]`.
+      obs: `proprio [(B,) PROPRIO_DIM]`, `objects [(B,) S, OBJECT_DIM]`, `mask [(B,) S]` with
+        1 ≤ S ≤ MAX_OBJECTS object slots.
       instruction: `[(B,) text_dim]` embedding of the templated instruction
         (`sc_jax.text.prompt`).
       config: the architecture.
