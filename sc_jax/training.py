@@ -171,14 +171,15 @@ def to_device(host: dict[str, np.ndarray], capacity: int | None = None,
       capacity: padded sample count (default `bucket(count)`); must be ≥ the count.
       table_rows: padded instruction-table rows (default `bucket(M, 16)`).
       sharding: where the arrays live (default: replicated over all local devices).
-      slots: object slots kept (default `obs.slot_bucket(used_slots(mask))`: a skill with four
+      slots: object slots kept (default `bucket(used_slots(mask), 1)`, at most MAX_OBJECTS:
+        1, 2, 4 or 8, so that the skills share a few compiled shapes; a skill with four
         objects trains on 4 of the 8 slots); must cover every slot holding a real object. The
         policy masks padded slots out, so the cut changes nothing but the work: a LoRA epoch
         on 4-object samples ran 1.24× as fast in 4 slots as in 8
         (`benchmarks/train_variants.py`, `reports/train_variants.json`).
     """
     used = used_slots(host["mask"])
-    slots = obs_lib.slot_bucket(used) if slots is None else slots
+    slots = min(obs_lib.MAX_OBJECTS, bucket(used, 1)) if slots is None else slots
     if not used <= slots <= host["mask"].shape[1]:
         raise ValueError(f"slots {slots}: the samples hold objects in slots 0 … {used - 1} "
                          f"of {host['mask'].shape[1]}")

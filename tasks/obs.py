@@ -127,14 +127,6 @@ def pad_objects(feats: jax.Array) -> tuple[jax.Array, jax.Array]:
     return padded, mask
 
 
-def slot_bucket(n: int) -> int:
-    """The object slots kept for a sample set whose real objects fill slots 0 … n−1: the smallest
-    power of two ≥ n (1, 2, 4 or 8), so that the skills share a few compiled shapes."""
-    if not 0 <= n <= MAX_OBJECTS:
-        raise ValueError(f"{n} object slots: must be in 0 … {MAX_OBJECTS}")
-    return min(MAX_OBJECTS, 1 << max(0, n - 1).bit_length())
-
-
 def trim_slots(obs: dict, n: int) -> dict:
     """The observation(s) with only object slots 0 … n−1 (`objects [..., n, OBJECT_DIM]`,
     `mask [..., n]`); `proprio` as it is.

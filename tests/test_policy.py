@@ -323,7 +323,6 @@ def test_cutting_padding_slots_keeps_the_outputs(setup):
     with pytest.raises(ValueError, match="slots"):
         P.apply(params, None, None, {**obs, "objects": obs["objects"][:0],
                                      "mask": obs["mask"][:0]}, emb, config=CFG)
-    assert [P.obs_lib.slot_bucket(n) for n in range(9)] == [1, 1, 2, 4, 4, 8, 8, 8, 8]
 
 
 def test_bad_shapes_are_rejected(setup):

@@ -74,7 +74,7 @@ def test_host_samples_and_padding():
     with pytest.raises(ValueError, match="capacity"):
         T.to_device(host, capacity=4)
     # Object slots: the demos' objects fill slots 0–1 of 8, so 2 are kept (the padding slots
-    # cut off, `obs.slot_bucket`), or as many as asked, never fewer than the objects need.
+    # cut off, a power of two), or as many as asked, never fewer than the objects need.
     assert data.objects.shape == (16, 2, obs_lib.OBJECT_DIM) and data.mask.shape == (16, 2)
     np.testing.assert_array_equal(np.asarray(data.objects[:8]), host["objects"][:, :2])
     assert T.used_slots(host["mask"]) == 2
@@ -84,6 +84,11 @@ def test_host_samples_and_padding():
     late = {**host, "mask": host["mask"].copy()}
     late["mask"][5, 4] = 1.0  # one row with an object in slot 4: slots 0–4 are kept, as 8
     assert T.used_slots(late["mask"]) == 5 and T.to_device(late).objects.shape[1] == 8
+    for used, kept in enumerate([1, 1, 2, 4, 4, 8, 8, 8, 8]):  # the slots kept per slots used
+        m = np.zeros((1, obs_lib.MAX_OBJECTS), np.float32)
+        m[0, :used] = 1.0
+        assert T.to_device({**host, "mask": np.repeat(m, 8, 0)}, capacity=16
+                           ).objects.shape[1] == kept
 
 
 def _tiny_data(capacity=64, n=40, seed=0, table_rows=16):
