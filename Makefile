@@ -23,7 +23,8 @@ demo: setup
 
 test: setup
 	$(PY) -m ruff check .
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup tests
+	# --durations: the slowest tests, in every CI log (the suite must stay under 30 min; README).
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --durations=30 tests
 
 lint: setup
 	$(PY) -m ruff check .
