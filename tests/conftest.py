@@ -14,11 +14,12 @@ settings.register_profile(
 settings.load_profile("sc_jax")
 
 
-# Files whose groups take the most worker time (`--durations`, 2026-12-18), in that order: run
-# first, so that the many short tests fill the end and no worker waits on a long group at the end.
+# Files whose groups take the most worker time (`--durations`, 2026-12-18; test_rollout_engine,
+# 3.3 min, added 2026-12-22), in that order: run first, so that the many short tests fill the
+# end and no worker waits on a long group at the end.
 LONGEST_FIRST = ("test_stream", "test_oracle", "test_tasks_api", "test_exported",
-                 "test_pretrain_data", "test_training", "test_policy", "test_skills_group_a",
-                 "test_tasks")
+                 "test_rollout_engine", "test_pretrain_data", "test_training", "test_policy",
+                 "test_skills_group_a", "test_tasks")
 
 
 def pytest_collection_modifyitems(items):

@@ -21,6 +21,7 @@ import train as train_mod
 from sc_jax import knowledge, pretrain, runtime, training
 from sc_jax import lora as lora_lib
 from sc_jax import policy as policy_lib
+from sc_jax import text as text_lib
 from sc_jax.methods import base
 from sc_jax.methods.skillscrafter import SkillsCrafter, SkillsCrafterConfig
 from sc_jax.text import TextEncoder
@@ -40,7 +41,9 @@ def toy(tmp_path_factory, tiny_base):
         data=train_mod.DataConfig(root=str(root / "demos"), sim_episodes=16, real_episodes=16,
                                   batch=16),
         train=dataclasses.replace(train_mod.TrainConfig(), epochs=2, batch_size=64),
-        episodes=8, open_world_every=0, success_matrix=True, eval_skills=STREAM,
+        # As many evaluation episodes as the demonstrations' batch: the evaluations run the MJX
+        # programs that generated the demonstrations (as the `demo` preset's 200 and 200).
+        episodes=16, open_world_every=0, success_matrix=True, eval_skills=STREAM,
         text_cache=str(root / "text_cache.npz"), progress=False, workers=1, method_processes=1)
     real = base.evaluate
 
@@ -171,24 +174,24 @@ def test_evaluate_with_top_routing_writes_aside(toy, monkeypatch):
         return real(name, c, *args)
 
     monkeypatch.setattr(train_mod, "make_method", spy)
-    out = evaluate.evaluate_run(run, episodes=8, skills=("S1",), routing="top",
+    out = evaluate.evaluate_run(run, episodes=cfg.episodes, skills=("S1",), routing="top",
                                 progress=False)
     assert set(out) == {"skillscrafter"} and [m[0] for m in made] == ["skillscrafter"]
     # The spy is the check that TOP is used: in this toy run the embodiment mask leaves one
     # candidate per skill, so every rule gives one-hot weights and the results cannot differ.
     assert made[0][1].top and not cfg.skillscrafter.top  # only the inference rule changed
     saved = json.loads((run / "eval_top" / "results.json").read_text())
-    assert saved["skillscrafter"]["final"]["S1"]["episodes"] == 8
+    assert saved["skillscrafter"]["final"]["S1"]["episodes"] == cfg.episodes
     made.clear()
-    evaluate.evaluate_run(run, episodes=8, skills=("S1",), embed="bare", progress=False)
+    evaluate.evaluate_run(run, episodes=cfg.episodes, skills=("S1",), embed="bare", progress=False)
     assert [(m[0], m[1].embed, m[1].top) for m in made] == [("skillscrafter", "bare", False)]
     assert cfg.skillscrafter.embed != "bare"
     assert (run / "eval_embed_bare" / "results.json").exists()
     assert (run / "results.json").read_bytes() == before
     with pytest.raises(ValueError, match="routing"):
-        evaluate.evaluate_run(run, episodes=8, skills=("S1",), routing="nearest")
+        evaluate.evaluate_run(run, episodes=cfg.episodes, skills=("S1",), routing="nearest")
     with pytest.raises(ValueError, match="embed"):
-        evaluate.evaluate_run(run, episodes=8, skills=("S1",), embed="clip")
+        evaluate.evaluate_run(run, episodes=cfg.episodes, skills=("S1",), embed="clip")
 
 
 def test_evaluate_route_prints_the_routing_and_refuses_bad_input(toy, capsys):
@@ -367,7 +370,18 @@ def test_resumed_stream_equals_uninterrupted(toy, monkeypatch):
 # ----- SkSA routing with the real encoder ----------------------------------------------------
 @pytest.fixture(scope="module")
 def encoder():
-    return TextEncoder()
+    """The real encoder, its cache holding every phrasing of every skill, bare and in the SPEC §1
+    template (what the tests below encode). The encoder runs fixed-size batches (`sc_jax.text`:
+    a text's embedding does not depend on its batch), so each of the tests' small calls, one per
+    skill, would cost a full batch: 16 skills' routing took 101 s so, and 12 s with the cache."""
+    enc = TextEncoder()
+    texts = []
+    for info in tasks.SKILLS:
+        env = tasks.make(info.skill_id)
+        phrasings = [p for v in env.variations for p in (*v.train, *v.test)]
+        texts += phrasings + [text_lib.prompt(env.embodiment.name, p) for p in phrasings]
+    enc.encode(texts)
+    return enc
 
 
 def _routing_method(cfg: SkillsCrafterConfig, encoder) -> SkillsCrafter:
