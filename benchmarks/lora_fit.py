@@ -9,7 +9,15 @@ temporary directory) on the first 800 demonstrations of a Franka skill / 100 of 
 trained adapter: building the samples, moving them to the device, compiling (if not cached)
 and the epochs. The same-run baseline is the steady-state rate of those epochs: `steady_s` =
 samples × epochs ÷ (samples/s of the epochs after the first), so `overhead_s` = total −
-steady is what data preparation and the compile add. Prints one JSON object.
+steady is what data preparation and the compile add.
+
+The floor beside each fit: XLA's FLOP count of the fit's loss and gradient per sample
+(`train_throughput.step_flops`, on a minibatch of the fit's own sample set, so with its object
+slots) times samples × epochs, divided by the machine's f32 matmul rate measured in the same
+run (2048³ on every host device, `train_throughput.matmul_gflops`): `floor_s` is the fit's
+time if every FLOP ran at that rate, and `floor_s / steady_s` the share of that rate the
+epochs reach. A target below `floor_s` is out of reach for this model on this machine
+whatever the code does short of computing less. Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -37,10 +45,17 @@ def main(argv: list[str] | None = None) -> int:
     from sc_jax import runtime
 
     runtime.configure()
+    import jax
+    import jax.numpy as jnp
+    from train_throughput import matmul_gflops, step_flops  # this script's folder
+
     import tasks
     import train as train_mod
     from sc_jax import oracle as oracle_lib
+    from sc_jax import policy as policy_lib
+    from sc_jax import training
     from sc_jax.training import TrainConfig
+    from tasks import dataset
 
     data, opt = train_mod.DataConfig(), TrainConfig()
     for s in args.skills:
@@ -63,6 +78,20 @@ def main(argv: list[str] | None = None) -> int:
                        "steady_s": round(steady, 1), "overhead_s": round(total - steady, 1),
                        "final_nll": rec["final"].get("nll")}
             print(json.dumps({"skill": s, **rows[s]}), file=sys.stderr, flush=True)
+        # FLOPs per sample of the fit's own step (after the timed fits: its compile is not in
+        # their seconds).
+        adapters = policy_lib.init_adapters(jax.random.key(0), orc.policy, cfg.rank)
+        for s in args.skills:
+            fit_set, _, _ = orc.training_set(dataset.load(cfg.demos, s), seed=0)
+            rows[s]["slots"] = int(fit_set.objects.shape[1])
+            rows[s]["step_flops_per_sample"] = step_flops(
+                orc.loss, adapters, orc.params,
+                training.gather(fit_set, jnp.arange(cfg.batch_size)), cfg.batch_size)
+    rate = matmul_gflops()["all_devices"]
+    for r in rows.values():
+        r["floor_s"] = round(r["samples"] * cfg.epochs * r["step_flops_per_sample"]
+                             / (rate * 1e9), 1)
+        r["floor_over_steady"] = round(r["floor_s"] / r["steady_s"], 3)
     totals = [r["total_s"] for r in rows.values()]
     print(json.dumps({
         "machine": runtime.machine(),
@@ -70,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
                    "epochs": opt.epochs, "lr": opt.lr, "batch_size": opt.batch_size},
         "skills": rows, "median_total_s": statistics.median(totals), "max_total_s": max(totals),
         "target_s": args.target, "met": max(totals) <= args.target,
+        "matmul_gflops": round(rate, 1),
+        "target_below_floor": [s for s, r in rows.items() if r["floor_s"] > args.target],
         "note": "2 shared CPU cores: absolute seconds drift with other load; steady_s is the "
                 "same run's epoch rate"}, indent=1))
     return 0
