@@ -373,7 +373,8 @@ def encoder():
     """The real encoder, its cache holding every phrasing of every skill, bare and in the SPEC §1
     template (what the tests below encode). The encoder runs fixed-size batches (`sc_jax.text`:
     a text's embedding does not depend on its batch), so each of the tests' small calls, one per
-    skill, would cost a full batch: 16 skills' routing took 101 s so, and 12 s with the cache."""
+    skill, would cost a full batch: routing 16 skills' phrasings took 101 s so (CI, 2026-12-22),
+    and 14 s with the cache, which takes 18 s to fill."""
     enc = TextEncoder()
     texts = []
     for info in tasks.SKILLS:
