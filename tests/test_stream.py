@@ -379,7 +379,7 @@ def encoder():
     texts = []
     for info in tasks.SKILLS:
         env = tasks.make(info.skill_id)
-        phrasings = [p for v in env.variations for p in (*v.train, *v.test)]
+        phrasings = [p for v in env.variations for p in v.phrasings]
         texts += phrasings + [text_lib.prompt(env.embodiment.name, p) for p in phrasings]
     enc.encode(texts)
     return enc
