@@ -3,6 +3,7 @@
     python evaluate.py runs/demo                   # evaluate the run's final knowledge bases
     python evaluate.py runs/demo --episodes 400    # more episodes per skill
     python evaluate.py --compare runs/a runs/b     # several evaluated runs in one table
+    python evaluate.py --compare runs/a runs/b --oracle runs/oracle   # … against the oracle
     python evaluate.py runs/demo --routing top --skills S17 S18   # TOP at inference only
     python evaluate.py runs/demo --embed bare     # route without the embodiment mask
     python evaluate.py runs/demo --route "open the drawer" --embodiment franka   # SkSI routing
@@ -253,6 +254,98 @@ def compare(runs: list[str]) -> str:
     return evaluation.markdown(merged)
 
 
+def _run_config(run: Path) -> dict:
+    """A run's stored configuration (`progress.json`), as a dict."""
+    path = run / "progress.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} missing: {run} is not a train.py run")
+    return json.loads(path.read_text())["config"]
+
+
+def _kb_base_hash(run: Path, name: str) -> str | None:
+    """The frozen base's hash that `name`'s latest knowledge base of `run` was learned on."""
+    from sc_jax import knowledge
+
+    kb = run / name / "kb"
+    try:
+        version = (kb / knowledge.LATEST).read_text().strip()
+        return json.loads((kb / version / "manifest.json").read_text())["base_hash"]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def oracle_comparison(runs: list[str], oracle: str) -> str:
+    """Each evaluated run's methods against the per-skill oracle of the run's seed.
+
+    `oracle` is the `--out` directory of `python -m sc_jax.oracle`: one `seed<N>/<skill>/eval.json`
+    per trained oracle. For a run of seed N this takes `seed<N>`, checks that its LoRAs were
+    trained on the base the run's knowledge base was learned on, and compares the mean ASR over
+    the run's stream skills with the oracle's mean over the same skills (issue 6's
+    "SkillsCrafter ≥ 85% of the per-skill oracle"). The two are measured on different episodes
+    (`sc_jax.oracle.episode_key`, `sc_jax.evaluation.episode_key`), each over its own count.
+    Raises if a stream skill has no oracle, or the bases differ.
+    """
+    import numpy as np
+
+    rows, diffs, by_method = [], [], {}
+    skills_all: list[str] = []
+    for r in runs:
+        run = Path(r)
+        cfg = _run_config(run)
+        seed, stream = int(cfg["seed"]), list(cfg["stream"])
+        path = run / "results.json"
+        if not path.exists():
+            raise FileNotFoundError(f"{path} missing: evaluate {r} first")
+        odir = Path(oracle) / f"seed{seed}"
+        missing = [s for s in stream if not (odir / s / "eval.json").exists()]
+        if missing:
+            raise FileNotFoundError(
+                f"{odir} has no oracle of {', '.join(missing)} ({r} is of seed {seed}); train "
+                f"them with `python -m sc_jax.oracle --base {cfg['pretrain']['out']} --demos "
+                f"{cfg['data']['root']} --seeds {seed} --skills {' '.join(missing)} --out "
+                f"{oracle}` and the run's data sizes and training settings")
+        orc = {s: json.loads((odir / s / "eval.json").read_text()) for s in stream}
+        for name, res in json.loads(path.read_text()).items():
+            base_hash = _kb_base_hash(run, name)
+            for s, e in orc.items():
+                if base_hash is not None and not base_hash.startswith(e["config"]["base"]):
+                    raise ValueError(f"{odir / s} was trained on base {e['config']['base']}, "
+                                     f"{r}/{name} on {base_hash[:16]}: not comparable")
+            ps = res["summary"]["per_skill"]
+            missing = [s for s in stream if s not in ps]
+            if missing:
+                raise ValueError(f"{r}/{name} has no final ASR for {', '.join(missing)}")
+            # Means as `sc_jax.evaluation.summarize` takes them, so that the run's own
+            # "mean ASR S1–S16" and this one agree to the last digit.
+            asr = float(np.mean([ps[s]["asr"] for s in stream]))
+            ora = float(np.mean([orc[s]["oracle"]["success"] for s in stream]))
+            label = f"{run.name}/{name}"
+            ratio = f"{asr / ora:.2f}" if ora > 0 else "n/a"
+            n = "/".join(str(k) for k in sorted({orc[s]["oracle"]["n"] for s in stream}))
+            rows.append(f"| {label} | {seed} | {len(stream)} | {100 * asr:.1f} | {100 * ora:.1f} "
+                        f"| {ratio} | {n} |")
+            diffs.append((label, {s: ps[s]["asr"] - orc[s]["oracle"]["success"] for s in stream}))
+            by_method.setdefault(name, []).append((asr, ora))
+            skills_all += [s for s in stream if s not in skills_all]
+    lines = [f"### Against the per-skill oracle (`{oracle}`, each run's seed)", "",
+             "| Run / method | seed | skills | mean ASR | oracle mean | ratio | oracle episodes |",
+             "|---|---|---|---|---|---|---|", *rows]
+    for name, pairs in by_method.items():
+        if len(pairs) > 1:
+            a = sum(p[0] for p in pairs) / len(pairs)
+            o = sum(p[1] for p in pairs) / len(pairs)
+            ratio = f"{a / o:.2f}" if o > 0 else "n/a"
+            lines += ["", f"- {name}, mean over the {len(pairs)} runs: {100 * a:.1f}% against the "
+                      f"oracle's {100 * o:.1f}% (ratio {ratio})"]
+    lines += ["", "ASR − oracle, points per skill:", "",
+              "| Run / method | " + " | ".join(skills_all) + " |",
+              "|---|" + "---|" * len(skills_all)]
+    for label, d in diffs:
+        lines.append(f"| {label} | " + " | ".join(f"{100 * d[s]:+.1f}" if s in d else "–"
+                                                  for s in skills_all) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -262,6 +355,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--methods", nargs="+")
     p.add_argument("--skills", nargs="+", help="only these skills (default: all 18)")
     p.add_argument("--compare", nargs="+", metavar="RUN", help="runs to put in one table")
+    p.add_argument("--oracle", metavar="DIR",
+                   help="with --compare: set each run against the per-skill oracle of its seed "
+                        "in DIR (`python -m sc_jax.oracle --out DIR`)")
     p.add_argument("--routing", choices=ROUTINGS,
                    help="re-evaluate SkillsCrafter with this SkSA rule at inference only "
                         "(report in RUN/eval_ROUTING/)")
@@ -274,8 +370,17 @@ def main(argv: list[str] | None = None) -> int:
                    help="the robot the --route instructions are for")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
+    if a.oracle and not a.compare:
+        p.error("--oracle goes with --compare RUN …")
     if a.compare:
-        print(compare(a.compare))
+        try:  # both tables are made before either prints
+            tables = [compare(a.compare)]
+            if a.oracle:
+                tables.append(oracle_comparison(a.compare, a.oracle))
+            print("\n".join(tables))
+        except (FileNotFoundError, ValueError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
         return 0
     if not a.run:
         p.error("give a run directory, or --compare RUN …")

@@ -18,12 +18,18 @@ This is how `SkillsCrafterConfig.inject_bias` was chosen (see its comment).
 base after its stage N (loaded read-only: the run is not touched), with train.py's key of
 that stage and SR_gt routing over the N+1 skills — so INA and SOT act as in the stream. With
 the run's own stream skill and no variant this reproduces that stage of the run.
+
+`--train-seeds S …` trains each variant once per seed with train.py's stage key of a run of that
+seed (the knowledge base and the evaluation episodes stay the run's): what a variant changes
+can then be set against what the draw of the initialisation and the minibatch order alone
+changes. Without it, the run's own seed.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import sys
 import time
@@ -59,6 +65,8 @@ def main(argv=None) -> int:
     p.add_argument("--variant", action="append", default=[],
                    help="field overrides, e.g. inject_bias=3 or no_ggm=true (repeatable; "
                         "none: the run's own configuration)")
+    p.add_argument("--train-seeds", type=int, nargs="+", default=None, metavar="SEED",
+                   help="train with the stage keys of runs of these seeds (default: the run's)")
     args = p.parse_args(argv)
 
     from sc_jax import runtime
@@ -91,15 +99,18 @@ def main(argv=None) -> int:
     methods = list(cfg.methods)
     if "skillscrafter" not in methods:
         cfg = dataclasses.replace(cfg, methods=("skillscrafter", *methods))
-    # train.py's keys for SkillsCrafter's stage `after + 1` and this skill's SR_gt episodes.
-    key = train_mod.stage_key(cfg, "skillscrafter", args.after)
+    # train.py's keys for SkillsCrafter's stage `after + 1` (of a run of each training seed)
+    # and this skill's SR_gt episodes (the run's).
+    train_seeds = args.train_seeds or [cfg.seed]
     ev_key = episode_key(cfg.seed, args.skill)
     fields = {f.name: getattr(cfg.skillscrafter, f.name)
               for f in dataclasses.fields(cfg.skillscrafter)}
     # The run's knowledge base as it was after stage `after` (read only: nothing is saved).
     kb_version = stages[args.after - 1]["kb_version"] if args.after else None
-    for text in args.variant or [""]:
-        over = parse_variant(text, fields)
+    overs = [parse_variant(text, fields) for text in args.variant or [""]]
+    for over, seed in itertools.product(overs, train_seeds):
+        key = train_mod.stage_key(dataclasses.replace(cfg, seed=seed), "skillscrafter",
+                                  args.after)
         method = SkillsCrafter(dataclasses.replace(cfg.skillscrafter, **over), pc, params,
                                cfg.train, encoder, progress=False)
         if kb_version is not None:
@@ -109,7 +120,8 @@ def main(argv=None) -> int:
         res, _ = base.evaluate(env, method, ev_key, cfg.episodes, config=pc,
                                replan_every=cfg.replan_every, upto=args.after + 1)
         k = int(res.success.sum())
-        print(json.dumps({"variant": over, "skill": args.skill, "after": args.after,
+        print(json.dumps({"variant": over, "train_seed": seed, "skill": args.skill,
+                          "after": args.after,
                           "episodes": cfg.episodes,
                           "success": k / cfg.episodes,
                           "ci95": metrics.wilson_interval(k, cfg.episodes),

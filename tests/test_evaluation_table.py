@@ -99,3 +99,61 @@ def test_provenance_line_in_the_report():
         {"m": {**_result(ps, 1.0), "provenance": prov}})
     # Results written before provenance was recorded have no line.
     assert "computed on" not in evaluation.markdown({"m": _result(ps, 1.0)})
+
+
+def _fake_run(root, name, seed, asr, base_hash="ab" * 32):
+    """A run directory as train.py and evaluate.py leave it, for what --compare reads."""
+    import json
+
+    run = root / name
+    kb = run / "skillscrafter" / "kb"
+    (kb / "v0002").mkdir(parents=True)
+    (kb / "LATEST").write_text("v0002\n")
+    (kb / "v0002" / "manifest.json").write_text(json.dumps({"base_hash": base_hash}))
+    cfg = {"seed": seed, "stream": sorted(asr), "pretrain": {"out": "runs/base"},
+           "data": {"root": "data/demos"}}
+    (run / "progress.json").write_text(json.dumps({"config": cfg}))
+    ps = {s: {"asr": a, "ci95": (0.0, 1.0), "sr_gt": a, "fr": 0.0} for s, a in asr.items()}
+    (run / "results.json").write_text(json.dumps({"skillscrafter": _result(ps, 1.0)}))
+    return str(run)
+
+
+def _fake_oracle(root, seed, success, base="ab" * 8):
+    import json
+
+    for s, p in success.items():
+        d = root / f"seed{seed}" / s
+        d.mkdir(parents=True)
+        (d / "eval.json").write_text(json.dumps({"config": {"base": base},
+                                                 "oracle": {"success": p, "n": 200}}))
+
+
+def test_compare_against_the_oracle_of_each_runs_seed(tmp_path):
+    import pytest
+
+    import evaluate
+
+    a = _fake_run(tmp_path, "a", 0, {"S1": 0.5, "S2": 0.1})
+    b = _fake_run(tmp_path, "b", 1, {"S1": 0.3, "S2": 0.1})
+    orc = tmp_path / "oracle"
+    _fake_oracle(orc, 0, {"S1": 0.4, "S2": 0.2})
+    _fake_oracle(orc, 1, {"S1": 0.6, "S2": 0.2})
+    md = evaluate.oracle_comparison([a, b], str(orc))
+    # Seed 0: mean ASR (50 + 10) / 2 = 30 against the oracle's (40 + 20) / 2 = 30: ratio 1.00.
+    assert "| a/skillscrafter | 0 | 2 | 30.0 | 30.0 | 1.00 | 200 |" in md
+    # Seed 1, its own oracle: 20 against 40, ratio 0.50.
+    assert "| b/skillscrafter | 1 | 2 | 20.0 | 40.0 | 0.50 | 200 |" in md
+    # Over both: 25 against 35 (0.714), the ratio of the means, not the mean of the ratios
+    # (0.75).
+    assert "mean over the 2 runs: 25.0% against the oracle's 35.0% (ratio 0.71)" in md
+    assert "| a/skillscrafter | +10.0 | -10.0 |" in md
+    assert "| b/skillscrafter | -30.0 | -10.0 |" in md
+    # An oracle trained on another base is refused; so is a seed without its oracle.
+    _fake_oracle(tmp_path / "other", 0, {"S1": 0.4, "S2": 0.2}, base="cd" * 8)
+    with pytest.raises(ValueError, match="not comparable"):
+        evaluate.oracle_comparison([a], str(tmp_path / "other"))
+    with pytest.raises(FileNotFoundError, match=r"seed1 has no oracle of S1, S2 .*--seeds 1"):
+        evaluate.oracle_comparison([b], str(tmp_path / "other"))
+    # The command line prints both tables, or an error and nothing else.
+    assert evaluate.main(["--compare", a, b, "--oracle", str(orc)]) == 0
+    assert evaluate.main(["--compare", b, "--oracle", str(tmp_path / "other")]) == 2
