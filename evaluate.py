@@ -274,20 +274,41 @@ def _kb_base_hash(run: Path, name: str) -> str | None:
         return None
 
 
+def _oracle_mismatch(cfg: dict, skill: str, odir: Path) -> str | None:
+    """How the oracle of `skill` in `odir` was trained differently from the run `cfg`'s stage:
+    its demonstrations' count or its epochs, learning rate or batch size (None: as the run)."""
+    import tasks
+
+    path = odir / skill / "adapter" / "config.json"
+    try:
+        o = json.loads(path.read_text())["config"]
+    except (OSError, ValueError, KeyError):
+        return f"{path} is unreadable"
+    want = {"demonstrations": cfg["data"]["real_episodes" if tasks.info(skill).embodiment == "ur5"
+                                          else "sim_episodes"],
+            "epochs": cfg["train"]["epochs"], "lr": cfg["train"]["lr"],
+            "batch_size": cfg["train"]["batch_size"]}
+    got = {"demonstrations": o["data"]["episodes"], "epochs": o["train"]["epochs"],
+           "lr": o["train"]["lr"], "batch_size": o["train"]["batch_size"]}
+    bad = [f"{k} {got[k]} (run {want[k]})" for k in want if got[k] != want[k]]
+    return ", ".join(bad) if bad else None
+
+
 def oracle_comparison(runs: list[str], oracle: str) -> str:
     """Each evaluated run's methods against the per-skill oracle of the run's seed.
 
     `oracle` is the `--out` directory of `python -m sc_jax.oracle`: one `seed<N>/<skill>/eval.json`
     per trained oracle. For a run of seed N this takes `seed<N>`, checks that its LoRAs were
-    trained on the base the run's knowledge base was learned on, and compares the mean ASR over
+    trained on the base the run's knowledge base was learned on, with the run's demonstration
+    count, epochs, learning rate and batch size, and compares the mean ASR over
     the run's stream skills with the oracle's mean over the same skills (issue 6's
     "SkillsCrafter ≥ 85% of the per-skill oracle"). The two are measured on different episodes
     (`sc_jax.oracle.episode_key`, `sc_jax.evaluation.episode_key`), each over its own count.
-    Raises if a stream skill has no oracle, or the bases differ.
+    Raises if a stream skill has no oracle, or it was trained otherwise or on another base.
     """
     import numpy as np
 
-    rows, diffs, by_method = [], [], {}
+    rows, diffs, by_method, unchecked = [], [], {}, []
     skills_all: list[str] = []
     for r in runs:
         run = Path(r)
@@ -305,8 +326,14 @@ def oracle_comparison(runs: list[str], oracle: str) -> str:
                 f"{cfg['data']['root']} --seeds {seed} --skills {' '.join(missing)} --out "
                 f"{oracle}` and the run's data sizes and training settings")
         orc = {s: json.loads((odir / s / "eval.json").read_text()) for s in stream}
+        for s in stream:
+            why = _oracle_mismatch(cfg, s, odir)
+            if why:
+                raise ValueError(f"{odir / s} was not trained as {r} trains {s}: {why}")
         for name, res in json.loads(path.read_text()).items():
             base_hash = _kb_base_hash(run, name)
+            if base_hash is None:
+                unchecked.append(f"{run.name}/{name}")
             for s, e in orc.items():
                 if base_hash is not None and not base_hash.startswith(e["config"]["base"]):
                     raise ValueError(f"{odir / s} was trained on base {e['config']['base']}, "
@@ -337,6 +364,8 @@ def oracle_comparison(runs: list[str], oracle: str) -> str:
             ratio = f"{a / o:.2f}" if o > 0 else "n/a"
             lines += ["", f"- {name}, mean over the {len(pairs)} runs: {100 * a:.1f}% against the "
                       f"oracle's {100 * o:.1f}% (ratio {ratio})"]
+    if unchecked:
+        lines += ["", f"- base not checked (no readable knowledge base): {', '.join(unchecked)}"]
     lines += ["", "ASR − oracle, points per skill:", "",
               "| Run / method | " + " | ".join(skills_all) + " |",
               "|---|" + "---|" * len(skills_all)]

@@ -1,6 +1,7 @@
 """The markdown table of `sc_jax.evaluation.markdown` (what evaluate.py prints and writes)."""
 
 import math
+from pathlib import Path
 
 from sc_jax import evaluation
 
@@ -111,24 +112,28 @@ def _fake_run(root, name, seed, asr, base_hash="ab" * 32):
     (kb / "LATEST").write_text("v0002\n")
     (kb / "v0002" / "manifest.json").write_text(json.dumps({"base_hash": base_hash}))
     cfg = {"seed": seed, "stream": sorted(asr), "pretrain": {"out": "runs/base"},
-           "data": {"root": "data/demos"}}
+           "data": {"root": "data/demos", "sim_episodes": 100, "real_episodes": 50},
+           "train": {"epochs": 10, "lr": 1e-3, "batch_size": 32}}
     (run / "progress.json").write_text(json.dumps({"config": cfg}))
     ps = {s: {"asr": a, "ci95": (0.0, 1.0), "sr_gt": a, "fr": 0.0} for s, a in asr.items()}
     (run / "results.json").write_text(json.dumps({"skillscrafter": _result(ps, 1.0)}))
     return str(run)
 
 
-def _fake_oracle(root, seed, success, base="ab" * 8):
+def _fake_oracle(root, seed, success, base="ab" * 8, epochs=10):
     import json
 
     for s, p in success.items():
         d = root / f"seed{seed}" / s
-        d.mkdir(parents=True)
+        (d / "adapter").mkdir(parents=True)
         (d / "eval.json").write_text(json.dumps({"config": {"base": base},
                                                  "oracle": {"success": p, "n": 200}}))
+        train = {"epochs": epochs, "lr": 1e-3, "batch_size": 32}
+        (d / "adapter" / "config.json").write_text(json.dumps(
+            {"config": {"data": {"episodes": 100}, "train": train}}))
 
 
-def test_compare_against_the_oracle_of_each_runs_seed(tmp_path):
+def test_compare_against_the_oracle_of_each_runs_seed(tmp_path, capsys):
     import pytest
 
     import evaluate
@@ -154,6 +159,21 @@ def test_compare_against_the_oracle_of_each_runs_seed(tmp_path):
         evaluate.oracle_comparison([a], str(tmp_path / "other"))
     with pytest.raises(FileNotFoundError, match=r"seed1 has no oracle of S1, S2 .*--seeds 1"):
         evaluate.oracle_comparison([b], str(tmp_path / "other"))
+    _fake_oracle(tmp_path / "longer", 0, {"S1": 0.4, "S2": 0.2}, epochs=20)
+    with pytest.raises(ValueError, match=r"not trained as .*: epochs 20 \(run 10\)"):
+        evaluate.oracle_comparison([a], str(tmp_path / "longer"))
+    # A run whose knowledge base is gone is compared, and its base said to be unchecked.
+    import shutil
+
+    shutil.rmtree(Path(a) / "skillscrafter" / "kb")
+    md = evaluate.oracle_comparison([a], str(orc))
+    assert "| a/skillscrafter | 0 | 2 | 30.0 | 30.0 | 1.00 | 200 |" in md
+    assert "base not checked (no readable knowledge base): a/skillscrafter" in md
     # The command line prints both tables, or an error and nothing else.
-    assert evaluate.main(["--compare", a, b, "--oracle", str(orc)]) == 0
+    capsys.readouterr()
+    assert evaluate.main(["--compare", b, "--oracle", str(orc)]) == 0
+    out = capsys.readouterr().out
+    assert "### ASR (%)" in out and "| b/skillscrafter | 1 | 2 | 20.0 | 40.0 | 0.50 | 200 |" in out
     assert evaluate.main(["--compare", b, "--oracle", str(tmp_path / "other")]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and "seed1 has no oracle of S1, S2" in err
