@@ -266,11 +266,9 @@ def _kb_base_hash(run: Path, name: str) -> str | None:
     """The frozen base's hash that `name`'s latest knowledge base of `run` was learned on."""
     from sc_jax import knowledge
 
-    kb = run / name / "kb"
     try:
-        version = (kb / knowledge.LATEST).read_text().strip()
-        return json.loads((kb / version / "manifest.json").read_text())["base_hash"]
-    except (OSError, ValueError, KeyError):
+        return knowledge.read_manifest(run / name / "kb")[1]["base_hash"]
+    except (knowledge.KnowledgeError, OSError, KeyError):
         return None
 
 

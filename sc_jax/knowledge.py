@@ -220,17 +220,7 @@ class KnowledgeBase:
           base_hash: if given, the hash of the frozen base the caller will use; a knowledge
             base learned on another base fails with `KnowledgeError`.
         """
-        root = Path(root)
-        if version is None:
-            ptr = root / LATEST
-            if not ptr.exists():
-                raise KnowledgeError(f"no knowledge base at {root} (no {LATEST} file)")
-            version = ptr.read_text().strip()
-        d = root / version
-        try:
-            manifest = json.loads((d / MANIFEST).read_text())
-        except (OSError, json.JSONDecodeError) as err:
-            raise KnowledgeError(f"{d / MANIFEST}: unreadable ({err})") from err
+        d, manifest = read_manifest(root, version)
         if manifest.get("format") != FORMAT or manifest.get("version") != FORMAT_VERSION:
             got = f"{manifest.get('format')!r} v{manifest.get('version')}"
             raise KnowledgeError(f"{d}: format {got}, expected {FORMAT!r} v{FORMAT_VERSION}")
@@ -251,6 +241,23 @@ class KnowledgeBase:
                 subspace=flat["subspace"], instructions=list(s["instructions"]),
                 meta=s.get("meta", {})))
         return kb
+
+
+def read_manifest(root: str | Path, version: str | None = None) -> tuple[Path, dict]:
+    """The directory and the parsed `manifest.json` of the newest (or a named) version, without
+    the skills' arrays: what `KnowledgeBase.load` starts from, and what a caller that only needs
+    the metadata (e.g. the base hash) reads. Raises `KnowledgeError` if absent or unreadable."""
+    root = Path(root)
+    if version is None:
+        ptr = root / LATEST
+        if not ptr.exists():
+            raise KnowledgeError(f"no knowledge base at {root} (no {LATEST} file)")
+        version = ptr.read_text().strip()
+    d = root / version
+    try:
+        return d, json.loads((d / MANIFEST).read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise KnowledgeError(f"{d / MANIFEST}: unreadable ({err})") from err
 
 
 def _next_version(root: Path) -> str:
