@@ -254,14 +254,6 @@ def compare(runs: list[str]) -> str:
     return evaluation.markdown(merged)
 
 
-def _run_config(run: Path) -> dict:
-    """A run's stored configuration (`progress.json`), as a dict."""
-    path = run / "progress.json"
-    if not path.exists():
-        raise FileNotFoundError(f"{path} missing: {run} is not a train.py run")
-    return json.loads(path.read_text())["config"]
-
-
 def _kb_base_hash(run: Path, name: str) -> str | None:
     """The frozen base's hash that `name`'s latest knowledge base of `run` was learned on."""
     from sc_jax import knowledge
@@ -272,9 +264,10 @@ def _kb_base_hash(run: Path, name: str) -> str | None:
         return None
 
 
-def _oracle_mismatch(cfg: dict, skill: str, odir: Path) -> str | None:
-    """How the oracle of `skill` in `odir` was trained differently from the run `cfg`'s stage:
-    its demonstrations' count or its epochs, learning rate or batch size (None: as the run)."""
+def _oracle_mismatch(cfg, skill: str, odir: Path) -> str | None:
+    """How the oracle of `skill` in `odir` was trained differently from a stage of the run
+    `cfg` (a `train.RunConfig`): its demonstrations' count or its epochs, learning rate or batch
+    size (None: as the run)."""
     import tasks
 
     path = odir / skill / "adapter" / "config.json"
@@ -282,10 +275,9 @@ def _oracle_mismatch(cfg: dict, skill: str, odir: Path) -> str | None:
         o = json.loads(path.read_text())["config"]
     except (OSError, ValueError, KeyError):
         return f"{path} is unreadable"
-    want = {"demonstrations": cfg["data"]["real_episodes" if tasks.info(skill).embodiment == "ur5"
-                                          else "sim_episodes"],
-            "epochs": cfg["train"]["epochs"], "lr": cfg["train"]["lr"],
-            "batch_size": cfg["train"]["batch_size"]}
+    want = {"demonstrations": (cfg.data.real_episodes if tasks.info(skill).embodiment == "ur5"
+                               else cfg.data.sim_episodes),
+            "epochs": cfg.train.epochs, "lr": cfg.train.lr, "batch_size": cfg.train.batch_size}
     got = {"demonstrations": o["data"]["episodes"], "epochs": o["train"]["epochs"],
            "lr": o["train"]["lr"], "batch_size": o["train"]["batch_size"]}
     bad = [f"{k} {got[k]} (run {want[k]})" for k in want if got[k] != want[k]]
@@ -306,12 +298,17 @@ def oracle_comparison(runs: list[str], oracle: str) -> str:
     """
     import numpy as np
 
+    import train as train_mod
+
+    def ratio(a: float, o: float) -> str:
+        return f"{a / o:.2f}" if o > 0 else "n/a"
+
     rows, diffs, by_method, unchecked = [], [], {}, []
     skills_all: list[str] = []
     for r in runs:
         run = Path(r)
-        cfg = _run_config(run)
-        seed, stream = int(cfg["seed"]), list(cfg["stream"])
+        cfg, _ = train_mod.load_run(run)
+        seed, stream = cfg.seed, list(cfg.stream)
         path = run / "results.json"
         if not path.exists():
             raise FileNotFoundError(f"{path} missing: evaluate {r} first")
@@ -320,21 +317,23 @@ def oracle_comparison(runs: list[str], oracle: str) -> str:
         if missing:
             raise FileNotFoundError(
                 f"{odir} has no oracle of {', '.join(missing)} ({r} is of seed {seed}); train "
-                f"them with `python -m sc_jax.oracle --base {cfg['pretrain']['out']} --demos "
-                f"{cfg['data']['root']} --seeds {seed} --skills {' '.join(missing)} --out "
+                f"them with `python -m sc_jax.oracle --base {cfg.pretrain.out} --demos "
+                f"{cfg.data.root} --seeds {seed} --skills {' '.join(missing)} --out "
                 f"{oracle}` and the run's data sizes and training settings")
         orc = {s: json.loads((odir / s / "eval.json").read_text()) for s in stream}
         for s in stream:
             why = _oracle_mismatch(cfg, s, odir)
             if why:
                 raise ValueError(f"{odir / s} was not trained as {r} trains {s}: {why}")
+        # The bases the oracles were trained on (a short hash each), with a skill of each.
+        oracle_bases = {e["config"]["base"]: s for s, e in orc.items()}
         for name, res in json.loads(path.read_text()).items():
             base_hash = _kb_base_hash(run, name)
             if base_hash is None:
                 unchecked.append(f"{run.name}/{name}")
-            for s, e in orc.items():
-                if base_hash is not None and not base_hash.startswith(e["config"]["base"]):
-                    raise ValueError(f"{odir / s} was trained on base {e['config']['base']}, "
+            for base, s in oracle_bases.items():
+                if base_hash is not None and not base_hash.startswith(base):
+                    raise ValueError(f"{odir / s} was trained on base {base}, "
                                      f"{r}/{name} on {base_hash[:16]}: not comparable")
             ps = res["summary"]["per_skill"]
             missing = [s for s in stream if s not in ps]
@@ -345,10 +344,9 @@ def oracle_comparison(runs: list[str], oracle: str) -> str:
             asr = float(np.mean([ps[s]["asr"] for s in stream]))
             ora = float(np.mean([orc[s]["oracle"]["success"] for s in stream]))
             label = f"{run.name}/{name}"
-            ratio = f"{asr / ora:.2f}" if ora > 0 else "n/a"
             n = "/".join(str(k) for k in sorted({orc[s]["oracle"]["n"] for s in stream}))
             rows.append(f"| {label} | {seed} | {len(stream)} | {100 * asr:.1f} | {100 * ora:.1f} "
-                        f"| {ratio} | {n} |")
+                        f"| {ratio(asr, ora)} | {n} |")
             diffs.append((label, {s: ps[s]["asr"] - orc[s]["oracle"]["success"] for s in stream}))
             by_method.setdefault(name, []).append((asr, ora))
             skills_all += [s for s in stream if s not in skills_all]
@@ -359,9 +357,8 @@ def oracle_comparison(runs: list[str], oracle: str) -> str:
         if len(pairs) > 1:
             a = sum(p[0] for p in pairs) / len(pairs)
             o = sum(p[1] for p in pairs) / len(pairs)
-            ratio = f"{a / o:.2f}" if o > 0 else "n/a"
             lines += ["", f"- {name}, mean over the {len(pairs)} runs: {100 * a:.1f}% against the "
-                      f"oracle's {100 * o:.1f}% (ratio {ratio})"]
+                      f"oracle's {100 * o:.1f}% (ratio {ratio(a, o)})"]
     if unchecked:
         lines += ["", f"- base not checked (no readable knowledge base): {', '.join(unchecked)}"]
     lines += ["", "ASR − oracle, points per skill:", "",

@@ -104,17 +104,23 @@ def test_provenance_line_in_the_report():
 
 def _fake_run(root, name, seed, asr, base_hash="ab" * 32):
     """A run directory as train.py and evaluate.py leave it, for what --compare reads."""
+    import dataclasses
     import json
+
+    import train
 
     run = root / name
     kb = run / "skillscrafter" / "kb"
     (kb / "v0002").mkdir(parents=True)
     (kb / "LATEST").write_text("v0002\n")
     (kb / "v0002" / "manifest.json").write_text(json.dumps({"base_hash": base_hash}))
-    cfg = {"seed": seed, "stream": sorted(asr), "pretrain": {"out": "runs/base"},
-           "data": {"root": "data/demos", "sim_episodes": 100, "real_episodes": 50},
-           "train": {"epochs": 10, "lr": 1e-3, "batch_size": 32}}
-    (run / "progress.json").write_text(json.dumps({"config": cfg}))
+    cfg = train.RunConfig(
+        run=str(run), stream=tuple(sorted(asr)), seed=seed,
+        pretrain=dataclasses.replace(train.PretrainConfig(), out="runs/base"),
+        data=dataclasses.replace(train.DataConfig(), root="data/demos", sim_episodes=100,
+                                 real_episodes=50),
+        train=dataclasses.replace(train.TrainConfig(), epochs=10, lr=1e-3, batch_size=32))
+    (run / "progress.json").write_text(json.dumps({"config": train.config_dict(cfg)}))
     ps = {s: {"asr": a, "ci95": (0.0, 1.0), "sr_gt": a, "fr": 0.0} for s, a in asr.items()}
     (run / "results.json").write_text(json.dumps({"skillscrafter": _result(ps, 1.0)}))
     return str(run)
