@@ -1,6 +1,7 @@
 """Wall time of one skill's LoRA at the default data size and training settings (issue 5).
 
     python benchmarks/lora_fit.py --base runs/base --demos data/demos800 --skills S6 S3 S11
+    python benchmarks/lora_fit.py --skills all --repeats 3   # every stream skill, 3 fits each
 
 For each skill: the oracle's LoRA fit (`sc_jax.oracle.Oracle.adapter`, retrained into a
 temporary directory) on the first 800 demonstrations of a Franka skill / 100 of a UR5 skill
@@ -17,7 +18,18 @@ slots) times samples × epochs, divided by the machine's f32 matmul rate measure
 run (2048³ on every host device, `train_throughput.matmul_gflops`): `floor_s` is the fit's
 time if every FLOP ran at that rate, and `floor_s / steady_s` the share of that rate the
 epochs reach. A target below `floor_s` is out of reach for this model on this machine
-whatever the code does short of computing less. Prints one JSON object.
+whatever the code does short of computing less.
+
+`--xla-option NAME=VALUE` compiles the training epoch with that XLA option (only that
+program; e.g. `xla_cpu_use_fusion_emitters=true`): a candidate measured against the default
+in another run of this script. Its adapters differ from the default's at rounding level and
+beyond (the final NLL shows it), so it is not what the oracle and the methods run.
+
+`--repeats N` fits each skill N times in a row (all in this process): the first fit of a
+skill compiles its epoch unless the persistent compilation cache (`sc_jax.runtime`) already
+holds it, the later ones find it compiled. `total_s` is then the median of a skill's N wall
+times and `first_total_s` the first one, and the epochs' rate is the median over all of them.
+Prints one JSON object; a line per fit goes to stderr as it ends.
 """
 
 from __future__ import annotations
@@ -38,9 +50,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--base", default="runs/base", help="pretrained base (sc_jax.pretrain)")
     p.add_argument("--demos", default="data/demos800", help="dataset root (tasks.dataset)")
     p.add_argument("--skills", nargs="+", default=["S6", "S3", "S11"],
-                   help="default: the smallest, a middle and the largest training skill")
+                   help="default: the smallest, a middle and the largest training skill; "
+                        "'all': the 16 stream skills")
+    p.add_argument("--repeats", type=int, default=1,
+                   help="fits per skill (the median is reported; the first may compile)")
     p.add_argument("--target", type=float, default=60.0, help="seconds per skill (issue 5)")
+    p.add_argument("--xla-option", action="append", default=[], metavar="NAME=VALUE",
+                   help="an XLA option for the training epoch only (repeatable), e.g. "
+                        "xla_cpu_use_fusion_emitters=true: a candidate, not what the oracle "
+                        "and the methods run")
     args = p.parse_args(argv)
+    if args.repeats < 1:
+        p.error(f"--repeats must be ≥ 1, got {args.repeats}")
+    xla_options = {}
+    for opt_arg in args.xla_option:
+        name, sep, value = opt_arg.partition("=")
+        if not sep or not name.startswith("xla_"):
+            p.error(f"--xla-option takes NAME=VALUE with an xla_… name, got {opt_arg!r}")
+        xla_options[name] = {"true": True, "false": False}.get(value.lower(), value)
 
     from sc_jax import runtime
 
@@ -58,6 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     from tasks import dataset
 
     data, opt = train_mod.DataConfig(), TrainConfig()
+    if args.skills == ["all"]:
+        args.skills = list(train_mod.STREAM)
     for s in args.skills:
         tasks.info(s)  # an unknown skill fails before any work
     rows = {}
@@ -66,18 +95,32 @@ def main(argv: list[str] | None = None) -> int:
                                     report=str(Path(tmp) / "r.md"), retrain=True,
                                     progress=False)
         orc = oracle_lib.Oracle(cfg)
+        if xla_options:  # the same epoch, compiled with the options
+            orc.epoch = training.make_train_epoch(orc.loss, orc.opt, cfg.batch_size,
+                                                  mesh=training.host_mesh(),
+                                                  compiler_options=xla_options)
         for s in args.skills:
-            t0 = time.perf_counter()
-            _, rec = orc.adapter(s, seed=0)
-            total = time.perf_counter() - t0
-            later = rec["epoch_seconds"][1:] or rec["epoch_seconds"]
+            walls, epochs = [], []
+            for i in range(args.repeats):
+                t0 = time.perf_counter()
+                _, rec = orc.adapter(s, seed=0)
+                walls.append(round(time.perf_counter() - t0, 1))
+                epochs.append(rec["epoch_seconds"])
+                print(json.dumps({"skill": s, "fit": i, "total_s": walls[-1],
+                                  "epoch_s": rec["epoch_seconds"],
+                                  "final_nll": rec["final"].get("nll")}),
+                      file=sys.stderr, flush=True)
+            # The epochs after each fit's first: none of them compiles.
+            later = [t for e in epochs for t in (e[1:] or e)]
             rate = rec["samples"] / statistics.median(later)
             steady = rec["samples"] * cfg.epochs / rate
+            total = statistics.median(walls)
             rows[s] = {"samples": rec["samples"], "total_s": round(total, 1),
-                       "epoch_s": rec["epoch_seconds"], "steady_samples_per_s": round(rate),
+                       "first_total_s": walls[0], "fits_s": walls,
+                       "epoch_s": epochs[0] if args.repeats == 1 else epochs,
+                       "steady_samples_per_s": round(rate),
                        "steady_s": round(steady, 1), "overhead_s": round(total - steady, 1),
                        "final_nll": rec["final"].get("nll")}
-            print(json.dumps({"skill": s, **rows[s]}), file=sys.stderr, flush=True)
         # FLOPs per sample of the fit's own step (after the timed fits: its compile is not in
         # their seconds).
         adapters = policy_lib.init_adapters(jax.random.key(0), orc.policy, cfg.rank)
@@ -97,8 +140,10 @@ def main(argv: list[str] | None = None) -> int:
         "machine": runtime.machine(),
         "config": {"sim_episodes": data.sim_episodes, "real_episodes": data.real_episodes,
                    "epochs": opt.epochs, "lr": opt.lr, "batch_size": opt.batch_size},
+        "repeats": args.repeats, "xla_options": xla_options,
         "skills": rows, "median_total_s": statistics.median(totals), "max_total_s": max(totals),
         "target_s": args.target, "met": max(totals) <= args.target,
+        "over_target": [s for s, r in rows.items() if r["total_s"] > args.target],
         "matmul_gflops": round(rate, 1),
         "target_below_floor": [s for s, r in rows.items() if r["floor_s"] > args.target],
         "note": "2 shared CPU cores: absolute seconds drift with other load; steady_s is the "

@@ -11,6 +11,10 @@ C, …; the first round warms up):
   the host devices (what the oracle and the methods run);
 - `fast_math`: the same lowered epoch compiled with `xla_cpu_enable_fast_math` (per program,
   through `compiler_options`: the MJX rollouts would keep their flags);
+- `fusion_emitters`: the same lowered epoch compiled with `xla_cpu_use_fusion_emitters=true`
+  (per program: `sc_jax.runtime` turns the emitters off for the whole process, for MJX's hinge
+  chains; the training step has none). Not the same arithmetic (its NLLs differ from the
+  first step);
 - `eigen_one_thread`: the same with `xla_cpu_multi_thread_eigen=false` (the two host devices
   already occupy both cores);
 - `one_psum`: the step under `jax.shard_map`, each device differentiating the sum of its rows'
@@ -133,6 +137,8 @@ def main() -> None:
     compiled = {
         "default": default.compile(),
         "fast_math": default.compile(compiler_options={"xla_cpu_enable_fast_math": True}),
+        "fusion_emitters": default.compile(
+            compiler_options={"xla_cpu_use_fusion_emitters": True}),
         "eigen_one_thread": default.compile(
             compiler_options={"xla_cpu_multi_thread_eigen": False}),
         "one_psum": one_psum_epoch(cfg, opt, args.batch, mesh).lower(

@@ -235,7 +235,8 @@ LossFn = Callable[[Any, Any, Batch, jax.Array], tuple[jax.Array, dict[str, jax.A
 
 def make_train_epoch(loss_fn: LossFn, optimizer: optax.GradientTransformation,
                      batch_size: int, *, mesh: jax.sharding.Mesh | None = None,
-                     donate: bool = True, max_traces: int | None = None):
+                     donate: bool = True, max_traces: int | None = None,
+                     compiler_options: dict[str, Any] | None = None):
     """A jitted `epoch(state, frozen, data, key) -> (state, metrics)`.
 
     Args:
@@ -246,6 +247,10 @@ def make_train_epoch(loss_fn: LossFn, optimizer: optax.GradientTransformation,
       donate: donate the input `TrainState` buffers (the caller must use the returned state).
       max_traces: if set, `chex.assert_max_traces` guard: tracing the epoch more often raises
         (a silent recompile — new shapes, dtypes or pytree structure — becomes an error).
+      compiler_options: XLA options for this program only (`jax.jit(compiler_options=…)`),
+        e.g. `{"xla_cpu_use_fusion_emitters": True}`, which `sc_jax.runtime` turns off for the
+        whole process (MJX's hinge chains). None: the process's flags. Measured candidates:
+        `benchmarks/train_variants.py`, `benchmarks/lora_fit.py --xla-option`.
 
     Returns:
       `epoch`; its metrics are `[capacity // B]` per-step arrays with `"active"` (1 for the
@@ -291,7 +296,8 @@ def make_train_epoch(loss_fn: LossFn, optimizer: optax.GradientTransformation,
 
     if max_traces is not None:
         epoch = chex.assert_max_traces(epoch, n=max_traces)
-    return jax.jit(epoch, donate_argnums=(0,) if donate else ())
+    return jax.jit(epoch, donate_argnums=(0,) if donate else (),
+                   compiler_options=compiler_options)
 
 
 def make_evaluate(loss_fn: LossFn, batch_size: int = 512):
