@@ -266,8 +266,8 @@ def _kb_base_hash(run: Path, name: str) -> str | None:
 
 def _oracle_mismatch(cfg, skill: str, odir: Path) -> str | None:
     """How the oracle of `skill` in `odir` was trained differently from a stage of the run
-    `cfg` (a `train.RunConfig`): its demonstrations' count or its epochs, learning rate or batch
-    size (None: as the run)."""
+    `cfg` (a `train.RunConfig`): its demonstrations' count or its epochs, learning rate, batch
+    size or weight EMA (None: as the run)."""
     import tasks
 
     path = odir / skill / "adapter" / "config.json"
@@ -277,9 +277,11 @@ def _oracle_mismatch(cfg, skill: str, odir: Path) -> str | None:
         return f"{path} is unreadable"
     want = {"demonstrations": (cfg.data.real_episodes if tasks.info(skill).embodiment == "ur5"
                                else cfg.data.sim_episodes),
-            "epochs": cfg.train.epochs, "lr": cfg.train.lr, "batch_size": cfg.train.batch_size}
+            "epochs": cfg.train.epochs, "lr": cfg.train.lr, "batch_size": cfg.train.batch_size,
+            "ema": cfg.train.ema}
     got = {"demonstrations": o["data"]["episodes"], "epochs": o["train"]["epochs"],
-           "lr": o["train"]["lr"], "batch_size": o["train"]["batch_size"]}
+           "lr": o["train"]["lr"], "batch_size": o["train"]["batch_size"],
+           "ema": o["train"].get("ema", 0.0)}
     bad = [f"{k} {got[k]} (run {want[k]})" for k in want if got[k] != want[k]]
     return ", ".join(bad) if bad else None
 

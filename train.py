@@ -156,7 +156,7 @@ def load_run(run: str | Path) -> tuple[RunConfig, dict]:
 
 # Fields added to the configuration after runs were made, with their defaults: at the default
 # a field stays out of the stream hash, so those runs hash (and `--resume`) as they did.
-LATER_FIELDS = {("data", "action_noise"): 0.0}
+LATER_FIELDS = {("data", "action_noise"): 0.0, ("train", "ema"): 0.0}
 
 
 def stream_hash(cfg: RunConfig) -> str:

@@ -47,6 +47,9 @@ class OracleConfig:
     # those skills as many optimizer steps as the Franka skills get.
     real_epochs: int | None = None
     lr: float = 1e-3  # Adam, constant (a cosine decay did worse: reports/lr_schedule.json)
+    # EMA decay of the LoRA weights, the result instead of the last iterate (`training.with_ema`;
+    # 0: the last iterate). A stream run's `train.ema` (`config_for`); `reports/ema_oracle.md`.
+    ema: float = 0.0
     batch_size: int = 32  # minibatch rows
     rank: int = 8  # LoRA rank r (SPEC §2)
     episodes: int = 200  # evaluation episodes per policy
@@ -65,7 +68,8 @@ def config_for(data, train, **overrides) -> OracleConfig:
     batch size); `overrides`: any other `OracleConfig` field (or these, e.g. `demos`)."""
     return OracleConfig(**{"demos": data.root, "train_episodes": data.sim_episodes,
                            "real_train_episodes": data.real_episodes, "epochs": train.epochs,
-                           "lr": train.lr, "batch_size": train.batch_size, **overrides})
+                           "lr": train.lr, "batch_size": train.batch_size, "ema": train.ema,
+                           **overrides})
 
 
 def episode_key(seed: int, skill: str):
@@ -133,7 +137,7 @@ class Oracle:
         # copied `runs/base_demo` retrained every cached LoRA).
         self.base_id = knowledge.tree_hash(self.params)[:16]
         self.encoder = text_lib.TextEncoder(cache_path=cfg.text_cache)
-        self.opt = optax.adam(cfg.lr)
+        self.opt = training.with_ema(optax.adam(cfg.lr), cfg.ema)
         self.loss = training.bc_loss(self.policy, train="adapters")
         self.epoch = training.make_train_epoch(self.loss, self.opt, cfg.batch_size,
                                                mesh=training.host_mesh())
@@ -168,7 +172,9 @@ class Oracle:
                 "data": {"skill": demos.skill_id, "sha256": demos.meta["sha256"],
                          "episodes": n},
                 "train": {"epochs": train_epochs(c, demos.skill_id), "lr": c.lr,
-                          "batch_size": c.batch_size, "rank": c.rank, "seed": seed}}
+                          "batch_size": c.batch_size, "rank": c.rank, "seed": seed,
+                          # only when set: the oracles cached before the field keep their key
+                          **({"ema": c.ema} if c.ema else {})}}
 
     def adapter(self, skill: str, seed: int) -> tuple[object, dict]:
         """The skill's trained adapters (cached) and their training record."""
@@ -227,7 +233,7 @@ class Oracle:
         adapters = policy_lib.init_adapters(k_init, self.policy, c.rank)
         opt, epoch = self.opt, self.epoch
         if optimizer is not None:
-            opt = optimizer
+            opt = training.with_ema(optimizer, c.ema)
             epoch = training.make_train_epoch(self.loss, opt, c.batch_size,
                                               mesh=training.host_mesh())
         state = training.init_state(adapters, opt)
@@ -239,7 +245,7 @@ class Oracle:
                   "epoch_seconds": [round(h["seconds"], 1) for h in hist],
                   "epoch_nll": [round(h["nll"], 4) for h in hist],  # the training curve
                   "final": {k: round(v, 4) for k, v in hist[-1].items() if k != "seconds"}}
-        return state.trainable, record
+        return training.ema_params(state, c.ema), record
 
     # ----- evaluation ---------------------------------------------------------------------
     def eval_config(self, seed: int) -> dict:

@@ -54,6 +54,14 @@ class TrainConfig:
     trace_weight: float = 0.0  # weight of the auxiliary end-effector trace loss
     seed: int = 0
     shard: bool = True  # split each minibatch over the host devices
+    # Decay d of an exponential moving average of the trainable weights, taken as the stage's
+    # result instead of the last iterate (`with_ema`); 0: the last iterate (SPEC §7). An
+    # addition to SPEC, off by default: measured on the oracle in `reports/ema_oracle.md`.
+    ema: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"TrainConfig.ema must be in [0, 1), got {self.ema}")
 
 
 @struct.dataclass
@@ -298,6 +306,53 @@ def make_train_epoch(loss_fn: LossFn, optimizer: optax.GradientTransformation,
         epoch = chex.assert_max_traces(epoch, n=max_traces)
     return jax.jit(epoch, donate_argnums=(0,) if donate else (),
                    compiler_options=compiler_options)
+
+
+def with_ema(optimizer: optax.GradientTransformation, decay: float
+             ) -> optax.GradientTransformation:
+    """`optimizer` that also keeps an exponential moving average of the updated parameters.
+
+    Its state is `(inner_state, (t, m))`: after the t-th update p_t (the parameters the update
+    produces), m_t = d·m_{t−1} + (1 − d)·p_t with m_0 = 0, and `ema_params` returns the
+    bias-corrected m_t / (1 − d^t) (as Adam corrects its moments), a weighted mean of
+    p_1 … p_t. The updates are `optimizer`'s unchanged, so training follows the same iterates;
+    only what `ema_params` reads differs. `decay = 0` returns `optimizer` itself.
+    """
+    if decay == 0:
+        return optimizer
+    if not 0.0 < decay < 1.0:
+        raise ValueError(f"EMA decay must be in [0, 1), got {decay}")
+
+    def init(params):
+        return optimizer.init(params), (jnp.zeros((), jnp.int32),
+                                        jax.tree.map(jnp.zeros_like, params))
+
+    def update(grads, state, params=None):
+        inner, (t, m) = state
+        updates, inner = optimizer.update(grads, inner, params)
+        new = optax.apply_updates(params, updates)
+        m = jax.tree.map(lambda a, p: decay * a + (1.0 - decay) * p, m, new)
+        return updates, (inner, (t + 1, m))
+
+    return optax.GradientTransformation(init, update)
+
+
+def ema_params(state: TrainState, decay: float) -> Any:
+    """What a training run with `with_ema(…, decay)` yields: the bias-corrected moving
+    average of its iterates (`state.trainable` itself when `decay` is 0 or no step was taken)."""
+    if decay == 0:
+        return state.trainable
+    t, m = state.opt_state[1]
+    t = int(t)
+    if t == 0:
+        return state.trainable
+    c = 1.0 / (1.0 - decay ** t)
+    return jax.tree.map(lambda a: a * c, m)
+
+
+def make_optimizer(train: TrainConfig) -> optax.GradientTransformation:
+    """The configured optimiser: Adam at `train.lr` (SPEC §7), with the EMA of `train.ema`."""
+    return with_ema(optax.adam(train.lr), train.ema)
 
 
 def make_evaluate(loss_fn: LossFn, batch_size: int = 512):

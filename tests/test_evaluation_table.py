@@ -126,7 +126,7 @@ def _fake_run(root, name, seed, asr, base_hash="ab" * 32):
     return str(run)
 
 
-def _fake_oracle(root, seed, success, base="ab" * 8, epochs=10):
+def _fake_oracle(root, seed, success, base="ab" * 8, epochs=10, ema=None):
     import json
 
     for s, p in success.items():
@@ -134,7 +134,8 @@ def _fake_oracle(root, seed, success, base="ab" * 8, epochs=10):
         (d / "adapter").mkdir(parents=True)
         (d / "eval.json").write_text(json.dumps({"config": {"base": base},
                                                  "oracle": {"success": p, "n": 200}}))
-        train = {"epochs": epochs, "lr": 1e-3, "batch_size": 32}
+        # As `Oracle.adapter_config` writes it: "ema" only when set.
+        train = {"epochs": epochs, "lr": 1e-3, "batch_size": 32, **({"ema": ema} if ema else {})}
         (d / "adapter" / "config.json").write_text(json.dumps(
             {"config": {"data": {"episodes": 100}, "train": train}}))
 
@@ -168,6 +169,9 @@ def test_compare_against_the_oracle_of_each_runs_seed(tmp_path, capsys):
     _fake_oracle(tmp_path / "longer", 0, {"S1": 0.4, "S2": 0.2}, epochs=20)
     with pytest.raises(ValueError, match=r"not trained as .*: epochs 20 \(run 10\)"):
         evaluate.oracle_comparison([a], str(tmp_path / "longer"))
+    _fake_oracle(tmp_path / "ema", 0, {"S1": 0.4, "S2": 0.2}, ema=0.99)
+    with pytest.raises(ValueError, match=r"not trained as .*: ema 0.99 \(run 0.0\)"):
+        evaluate.oracle_comparison([a], str(tmp_path / "ema"))
     # A run whose knowledge base is gone is compared, and its base said to be unchecked.
     import shutil
 

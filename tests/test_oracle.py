@@ -1,5 +1,6 @@
 """The oracle's multi-seed report: per-skill means, pooled intervals, per-seed stream means."""
 
+import dataclasses
 import json
 import math
 
@@ -96,6 +97,9 @@ def test_config_for_takes_the_run_data_size_and_optimisation():
     assert (cfg.base, cfg.progress, cfg.rank) == ("b", False, oracle.OracleConfig().rank)
     assert oracle.config_for(data, opt, demos="other").demos == "other"  # an override wins
     assert [oracle.train_episodes(cfg, s) for s in ("S1", "S13")] == [70, 30]
+    # The run's weight EMA goes with it (default 0: the last iterate, SPEC §7).
+    assert cfg.ema == 0.0
+    assert oracle.config_for(data, dataclasses.replace(opt, ema=0.99)).ema == 0.99
 
 
 def test_oracle_trains_evaluates_on_its_episodes_and_caches(tmp_path, monkeypatch, tiny_base):

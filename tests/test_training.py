@@ -194,6 +194,62 @@ def test_training_is_deterministic_for_a_seed_and_shards_match_one_device():
                                 atol=1e-5)
 
 
+def test_weight_ema_is_the_bias_corrected_moving_average_of_the_iterates():
+    """`with_ema` against the recurrence written out in NumPy: plain SGD on a quadratic, whose
+    iterates p_t = p_{t-1} − η·2(p_{t-1} − c) are known in closed form, and their EMA
+    m_t = d·m_{t−1} + (1 − d)·p_t, m_0 = 0, read as m_t / (1 − d^t)."""
+    c, eta, d, steps = np.array([1.0, -2.0, 0.5]), 0.1, 0.9, 7
+    opt = T.with_ema(optax.sgd(eta), d)
+    p = jnp.zeros(3)
+    state = opt.init(p)
+    grad = jax.grad(lambda x: jnp.sum((x - c) ** 2))
+    for _ in range(steps):
+        u, state = opt.update(grad(p), state, p)
+        p = optax.apply_updates(p, u)
+    ps, m, want_p = [], np.zeros(3), np.zeros(3)
+    for _ in range(steps):
+        want_p = want_p - eta * 2 * (want_p - c)
+        ps.append(want_p)
+        m = d * m + (1 - d) * want_p
+    np.testing.assert_allclose(np.asarray(p), want_p, rtol=1e-6)  # the iterates: SGD's own
+    ts = T.TrainState(p, state, jnp.asarray(steps))
+    got = np.asarray(T.ema_params(ts, d))
+    np.testing.assert_allclose(got, m / (1 - d ** steps), rtol=1e-6)
+    # The same as the explicit weighted mean of the iterates, weights ∝ d^(t−k).
+    w = np.array([d ** (steps - k) for k in range(1, steps + 1)])
+    np.testing.assert_allclose(got, (w[:, None] * np.array(ps)).sum(0) / w.sum(), rtol=1e-6)
+    # Decay 0 is the optimiser itself and the last iterate.
+    sgd = optax.sgd(eta)
+    assert T.with_ema(sgd, 0.0) is sgd
+    assert T.ema_params(T.TrainState(p, sgd.init(p), jnp.asarray(1)), 0.0) is p
+    with pytest.raises(ValueError, match="EMA decay"):
+        T.with_ema(sgd, 1.0)
+    with pytest.raises(ValueError, match="TrainConfig.ema"):
+        T.TrainConfig(ema=-0.1)
+
+
+def test_the_ema_trains_the_same_iterates_inside_the_jitted_epoch():
+    """In `make_train_epoch` the wrapped optimiser takes the same steps as the plain one (the
+    iterate is bit for bit Adam's), and its EMA is a different, averaged result; a skipped
+    (padding) step does not count."""
+    data = _tiny_data()  # 40 samples, batch 8: five real steps per epoch
+    params = P.init_params(jax.random.key(0), CFG)
+    out = {}
+    for d in (0.0, 0.8):
+        opt = T.with_ema(optax.adam(3e-3), d)
+        epoch = T.make_train_epoch(T.bc_loss(CFG, train="adapters"), opt, 8)
+        state = T.init_state(P.init_adapters(jax.random.key(1), CFG), opt)
+        state, _ = T.fit(epoch, state, params, data, jax.random.key(2), 2, progress=False)
+        out[d] = state
+    chex.assert_trees_all_equal(jax.tree.map(np.asarray, out[0.0].trainable),
+                                jax.tree.map(np.asarray, out[0.8].trainable))
+    assert int(out[0.8].opt_state[1][0]) == 10  # 2 epochs × 5 real steps, padding skipped
+    ema = T.ema_params(out[0.8], 0.8)
+    b_last = np.asarray(out[0.8].trainable[0]["q"].B)
+    b_ema = np.asarray(ema[0]["q"].B)
+    assert np.abs(b_ema).max() > 0 and not np.allclose(b_ema, b_last)
+
+
 def test_a_larger_padding_trains_exactly_the_same():
     """What `sc_jax.methods.base.stream_shapes` relies on: the same samples padded to a larger
     capacity and instruction table give the same minibatches and the same trained adapters,

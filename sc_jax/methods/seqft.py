@@ -16,7 +16,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from sc_jax import knowledge, training
 from sc_jax import policy as policy_lib
@@ -53,7 +52,7 @@ class SeqFT:
             adapters = policy_lib.init_adapters(k_init, self.pc)
         else:  # a fresh copy: training donates its state, the stored snapshot must survive
             adapters = jax.tree.map(jnp.copy, adapters)
-        opt = optax.adam(self.train_cfg.lr)
+        opt = training.make_optimizer(self.train_cfg)
         state = training.init_state(adapters, opt)
         state, history = training.fit(_epoch_fn(self.pc, self.train_cfg), state, self.base,
                                       data.samples, k_train, self.train_cfg.epochs,
@@ -61,8 +60,9 @@ class SeqFT:
         meta = {"stage": stage, "demos": data.num_demos, "samples": int(data.samples.count),
                 "train": history[-1] if history else {},
                 "seconds": float(sum(h["seconds"] for h in history))}
+        learned = base.host_copy(training.ema_params(state, self.train_cfg.ema))
         self.kb.add(knowledge.SkillEntry(
-            data.skill_id, data.name, data.embodiment, base.host_copy(state.trainable),
+            data.skill_id, data.name, data.embodiment, learned,
             base.constant_gates(self.pc), np.zeros((1, 1), np.float32), list(data.phrasings),
             meta))
         return meta
@@ -95,4 +95,5 @@ class SeqFT:
 def _epoch_fn(pc: policy_lib.PolicyConfig, train: training.TrainConfig):
     mesh = training.host_mesh() if train.shard else None
     return training.make_train_epoch(training.bc_loss(pc, trace_weight=train.trace_weight),
-                                     optax.adam(train.lr), train.batch_size, mesh=mesh)
+                                     training.make_optimizer(train), train.batch_size,
+                                     mesh=mesh)

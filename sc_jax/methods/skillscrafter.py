@@ -34,7 +34,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 import tasks
 from sc_jax import knowledge, orthogonal, subspace, training
@@ -332,13 +331,13 @@ class SkillsCrafter:
         frozen = {"base": self.base,
                   "prev": base.pad_stack([e.adapters for e in self.kb.entries],
                                          cfg.t_max, zero)}
-        opt = optax.adam(self.train_cfg.lr)
+        opt = training.make_optimizer(self.train_cfg)
         state = training.init_state(trainable, opt)
         epoch = _epoch_fn(pc, cfg, self.train_cfg)
         state, history = training.fit(epoch, state, frozen, data.samples, k_train,
                                       self.train_cfg.epochs, progress=self.progress,
                                       desc=f"{data.skill_id} train")
-        learned = base.host_copy(state.trainable)
+        learned = base.host_copy(training.ema_params(state, self.train_cfg.ema))
         gates = learned.get("gates", base.constant_gates(pc))
         final = history[-1] if history else {}
         meta = {"stage": stage, "demos": data.num_demos, "samples": int(data.samples.count),
@@ -424,5 +423,6 @@ def _epoch_fn(pc: policy_lib.PolicyConfig, cfg: SkillsCrafterConfig,
               train: training.TrainConfig):
     mesh = training.host_mesh() if train.shard else None
     return training.make_train_epoch(skillscrafter_loss(pc, cfg, train.trace_weight),
-                                     optax.adam(train.lr), train.batch_size, mesh=mesh)
+                                     training.make_optimizer(train), train.batch_size,
+                                     mesh=mesh)
 
