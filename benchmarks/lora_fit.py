@@ -27,8 +27,9 @@ beyond (the final NLL shows it), so it is not what the oracle and the methods ru
 
 `--repeats N` fits each skill N times in a row (all in this process): the first fit of a
 skill compiles its epoch unless the persistent compilation cache (`sc_jax.runtime`) already
-holds it, the later ones find it compiled. `total_s` is then the median of a skill's N wall
-times and `first_total_s` the first one, and the epochs' rate is the median over all of them.
+holds it, the later ones find it compiled. `total_s` is then the median wall time of the
+later fits (those with the epoch compiled), `first_total_s` the first one's, and the epochs'
+rate the median over all of them.
 Prints one JSON object; a line per fit goes to stderr as it ends.
 """
 
@@ -53,7 +54,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="default: the smallest, a middle and the largest training skill; "
                         "'all': the 16 stream skills")
     p.add_argument("--repeats", type=int, default=1,
-                   help="fits per skill (the median is reported; the first may compile)")
+                   help="fits per skill: the median of those after the first is reported "
+                        "(the first may compile)")
     p.add_argument("--target", type=float, default=60.0, help="seconds per skill (issue 5)")
     p.add_argument("--xla-option", action="append", default=[], metavar="NAME=VALUE",
                    help="an XLA option for the training epoch only (repeatable), e.g. "
@@ -114,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             later = [t for e in epochs for t in (e[1:] or e)]
             rate = rec["samples"] / statistics.median(later)
             steady = rec["samples"] * cfg.epochs / rate
-            total = statistics.median(walls)
+            total = statistics.median(walls[1:] or walls)  # the fits with the epoch compiled
             rows[s] = {"samples": rec["samples"], "total_s": round(total, 1),
                        "first_total_s": walls[0], "fits_s": walls,
                        "epoch_s": epochs[0] if args.repeats == 1 else epochs,
