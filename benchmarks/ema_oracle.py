@@ -31,35 +31,27 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def with_ema(inner, decays: tuple[float, ...]):
-    """`inner` (an optax transformation) that also keeps bias-corrected EMAs of the updated
-    parameters in its state: `state[1]` = (step, (ema_d for d in decays))."""
-    import jax
-    import jax.numpy as jnp
+def ema_optimizer(lr: float, decays: tuple[float, ...]):
+    """Adam with one `training.with_ema` per decay, nested (the last decay outermost)."""
     import optax
 
-    def init(params):
-        zeros = tuple(jax.tree.map(jnp.zeros_like, params) for _ in decays)
-        return inner.init(params), (jnp.zeros((), jnp.int32), zeros)
+    from sc_jax import training
 
-    def update(grads, state, params):
-        s, (t, emas) = state
-        updates, s = inner.update(grads, s, params)
-        new = optax.apply_updates(params, updates)
-        emas = tuple(jax.tree.map(lambda e, p, d=d: d * e + (1 - d) * p, e, new)
-                     for d, e in zip(decays, emas, strict=True))
-        return updates, (s, (t + 1, emas))
-
-    return optax.GradientTransformation(init, update)
+    opt = optax.adam(lr)
+    for d in decays:
+        opt = training.with_ema(opt, d)
+    return opt
 
 
-def debiased(state, decays):
-    """The EMAs of `with_ema`'s state, bias-corrected: {decay: params}."""
-    import jax
+def ema_results(state, decays: tuple[float, ...]) -> dict:
+    """{decay: bias-corrected EMA} of `ema_optimizer`'s state (`training.ema_params` per level)."""
+    from sc_jax import training
 
-    t, emas = state[1]
-    return {d: jax.tree.map(lambda e, d=d: e / (1 - d ** t), e)
-            for d, e in zip(decays, emas, strict=True)}
+    out, opt_state = {}, state.opt_state
+    for d in reversed(decays):
+        out[d] = training.ema_params(state.replace(opt_state=opt_state), d)
+        opt_state = opt_state[0]
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,7 +80,6 @@ def main(argv: list[str] | None = None) -> int:
     runtime.configure()
     import jax
     import numpy as np
-    import optax
 
     import tasks
     import train as train_mod
@@ -105,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
                                  report="/dev/null", progress=False)
     orc = oracle_lib.Oracle(ocfg)
     pc = orc.policy
-    opt = with_ema(optax.adam(ocfg.lr), decays)
+    opt = ema_optimizer(ocfg.lr, decays)
     epoch = training.make_train_epoch(orc.loss, opt, ocfg.batch_size, mesh=training.host_mesh())
     ep_seed = cfg.seed if args.episode_seed is None else args.episode_seed
     for skill in args.skills:
@@ -127,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
             state, hist = training.fit(epoch, state, orc.params, data, k_fit,
                                        oracle_lib.train_epochs(ocfg, skill), progress=False)
             cands = {"final": state.trainable,
-                     **{f"ema{d:g}": v for d, v in debiased(state.opt_state, decays).items()}}
+                     **{f"ema{d:g}": ema_results(state, decays)[d] for d in decays}}
             row = {"skill": skill, "key": kname, "episode_seed": ep_seed,
                    "episodes": args.episodes, "final_nll": round(hist[-1]["nll"], 4)}
             for name, params in cands.items():
