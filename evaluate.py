@@ -317,11 +317,15 @@ def oracle_comparison(runs: list[str], oracle: str) -> str:
         odir = Path(oracle) / f"seed{seed}"
         missing = [s for s in stream if not (odir / s / "eval.json").exists()]
         if missing:
+            t = cfg.train
             raise FileNotFoundError(
                 f"{odir} has no oracle of {', '.join(missing)} ({r} is of seed {seed}); train "
-                f"them with `python -m sc_jax.oracle --base {cfg.pretrain.out} --demos "
-                f"{cfg.data.root} --seeds {seed} --skills {' '.join(missing)} --out "
-                f"{oracle}` and the run's data sizes and training settings")
+                f"them as the run trains its stages: `python -m sc_jax.oracle --base "
+                f"{cfg.pretrain.out} --demos {cfg.data.root} --train-episodes "
+                f"{cfg.data.sim_episodes} --real-train-episodes {cfg.data.real_episodes} "
+                f"--epochs {t.epochs} --lr {t.lr:g} --batch-size {t.batch_size}"
+                f"{f' --ema {t.ema:g}' if t.ema else ''} --seeds {seed} --skills "
+                f"{' '.join(missing)} --out {oracle}`")
         orc = {s: json.loads((odir / s / "eval.json").read_text()) for s in stream}
         for s in stream:
             why = _oracle_mismatch(cfg, s, odir)

@@ -103,6 +103,14 @@ def presets() -> dict:
     # The demo departs from the paper's training hyper-parameters (lr 1e-4, 4 epochs, batch
     # 128, tuned for a 7B backbone and 800 demos): this small policy, on 100 / 50 demos, needs
     # far more optimiser steps — lr 1e-3, batch 32, 10 epochs (see reports/oracle.md).
+    # Each stage's (and the oracle's, `sc_jax.oracle.config_for`) result is an EMA of the LoRA
+    # weights at decay 0.99 instead of SPEC §7's last iterate (`training.with_ema`; `paper`
+    # keeps the last iterate): on these few demonstrations the last iterate is a lottery of the
+    # training key (one stage under nine keys 17.5–86%, `reports/training_keys.md`). Measured
+    # on seeds 0–3 with and without it (same keys and episodes, `reports/ema_oracle.md`):
+    # SkillsCrafter's mean ASR 20.9% (s.d. 0.9 points over the seeds) against 19.3% (4.6), its
+    # ratio to the oracle of the same training 94–109% against 76–114%. `--train.ema 0` runs
+    # the last iterate.
     # It probes the never-trained S17/S18 after stages 8 and 16 only (the last probe is also
     # the final evaluation's): a probe cost SkillsCrafter 33-48 s of the ≤ 30-min budget, and
     # SkillsCrafter's S18 scored the same at stages 4, 8 and 12 in every run so far
@@ -110,7 +118,7 @@ def presets() -> dict:
     demo = dataclasses.replace(
         paper, run="runs/demo", data=DataConfig(sim_episodes=100, real_episodes=50),
         pretrain=PRE["demo"], open_world_every=8,
-        train=TrainConfig(lr=1e-3, epochs=10, batch_size=32))
+        train=TrainConfig(lr=1e-3, epochs=10, batch_size=32, ema=0.99))
     tiny = dataclasses.replace(  # CI: two skills, tiny everything
         paper, run="runs/tiny", stream=("S13", "S1"), episodes=16, open_world_every=2,
         eval_skills=("S13", "S1", "S17", "S18"),

@@ -102,7 +102,7 @@ def test_provenance_line_in_the_report():
     assert "computed on" not in evaluation.markdown({"m": _result(ps, 1.0)})
 
 
-def _fake_run(root, name, seed, asr, base_hash="ab" * 32):
+def _fake_run(root, name, seed, asr, base_hash="ab" * 32, ema=0.0):
     """A run directory as train.py and evaluate.py leave it, for what --compare reads."""
     import dataclasses
     import json
@@ -119,7 +119,8 @@ def _fake_run(root, name, seed, asr, base_hash="ab" * 32):
         pretrain=dataclasses.replace(train.PretrainConfig(), out="runs/base"),
         data=dataclasses.replace(train.DataConfig(), root="data/demos", sim_episodes=100,
                                  real_episodes=50),
-        train=dataclasses.replace(train.TrainConfig(), epochs=10, lr=1e-3, batch_size=32))
+        train=dataclasses.replace(train.TrainConfig(), epochs=10, lr=1e-3, batch_size=32,
+                                  ema=ema))
     (run / "progress.json").write_text(json.dumps({"config": train.config_dict(cfg)}))
     ps = {s: {"asr": a, "ci95": (0.0, 1.0), "sr_gt": a, "fr": 0.0} for s, a in asr.items()}
     (run / "results.json").write_text(json.dumps({"skillscrafter": _result(ps, 1.0)}))
@@ -166,6 +167,26 @@ def test_compare_against_the_oracle_of_each_runs_seed(tmp_path, capsys):
         evaluate.oracle_comparison([a], str(tmp_path / "other"))
     with pytest.raises(FileNotFoundError, match=r"seed1 has no oracle of S1, S2 .*--seeds 1"):
         evaluate.oracle_comparison([b], str(tmp_path / "other"))
+    # The command it gives trains the oracle the run's way: parsed by the oracle's own CLI, it
+    # is the `config_for` of the run's data and training (with and without the weight EMA).
+    import re
+    import shlex
+
+    import tyro
+
+    import train
+    from sc_jax import oracle as oracle_mod
+
+    for run, ema in ((b, 0.0), (_fake_run(tmp_path, "b_ema", 1, {"S1": 0.3}, ema=0.99), 0.99)):
+        with pytest.raises(FileNotFoundError) as err:
+            evaluate.oracle_comparison([run], str(tmp_path / "other"))
+        argv = shlex.split(re.search(r"`python -m sc_jax.oracle (.*)`", str(err.value))[1])
+        assert ("--ema" in argv) == bool(ema)
+        run_cfg, _ = train.load_run(run)
+        assert tyro.cli(oracle_mod.OracleConfig, args=argv) == oracle_mod.config_for(
+            run_cfg.data, run_cfg.train, base="runs/base", seeds=(1,),
+            skills=tuple(run_cfg.stream), out=str(tmp_path / "other"))
+        assert run_cfg.train.ema == ema
     _fake_oracle(tmp_path / "longer", 0, {"S1": 0.4, "S2": 0.2}, epochs=20)
     with pytest.raises(ValueError, match=r"not trained as .*: epochs 20 \(run 10\)"):
         evaluate.oracle_comparison([a], str(tmp_path / "longer"))

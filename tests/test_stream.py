@@ -40,7 +40,9 @@ def toy(tmp_path_factory, tiny_base):
         train_mod.presets()["tiny"][1], run=str(root / "full"), pretrain=pre,
         data=train_mod.DataConfig(root=str(root / "demos"), sim_episodes=16, real_episodes=16,
                                   batch=16),
-        train=dataclasses.replace(train_mod.TrainConfig(), epochs=2, batch_size=64),
+        # The weight EMA on, as in the `demo` preset: the stream, its resume and its knowledge
+        # base run through `training.with_ema` / `ema_params`.
+        train=dataclasses.replace(train_mod.TrainConfig(), epochs=2, batch_size=64, ema=0.9),
         # As many evaluation episodes as the demonstrations' batch: the evaluations run the MJX
         # programs that generated the demonstrations (as the `demo` preset's 200 and 200).
         episodes=16, open_world_every=0, success_matrix=True, eval_skills=STREAM,
@@ -319,10 +321,14 @@ def test_demonstrations_are_reused_only_if_made_as_configured():
     # as they were (ec33468); the generation batch's new default (256 → 200, 2026-12-19)
     # changes the demonstrations' rounding, so the `demo` and `paper` hashes changed (`tiny`
     # sets its own batch): a run made before is not resumed on other data. `demo`'s changed
-    # again with its S17/S18 probes after stages 8 and 16 only (29624ab).
+    # again with its S17/S18 probes after stages 8 and 16 only (29624ab), and with its weight
+    # EMA (0.99); `--train.ema 0` gives back the hash of the runs made before.
     presets = train_mod.presets()
     assert {k: train_mod.stream_hash(v[1]) for k, v in presets.items()} == {
-        "demo": "c491a8d7970f2536", "paper": "8d2f4db32aa1323f", "tiny": "b248f1ca69fcba70"}
+        "demo": "5951ce4f07435e67", "paper": "8d2f4db32aa1323f", "tiny": "b248f1ca69fcba70"}
+    assert train_mod.stream_hash(dataclasses.replace(
+        presets["demo"][1], train=dataclasses.replace(presets["demo"][1].train, ema=0.0))) == \
+        "c491a8d7970f2536"
     demo = presets["demo"][1]
     assert train_mod.stream_hash(dataclasses.replace(
         demo, data=dataclasses.replace(demo.data, action_noise=0.2))) != "7d8e0b24aa05457f"
