@@ -1,6 +1,6 @@
 """Learn the skill stream S1…S16 in order, then evaluate all 18 skills task-id-free.
 
-    python train.py demo                      # the README default (28–95 min, 2 cores, cold cache)
+    python train.py demo                      # the README default (21–95 min, 2 cores, cold cache)
     python train.py paper                     # sized as the paper (800 / 100 demos per skill)
     python train.py demo --resume             # continue a killed run at its next stage
     python train.py demo --methods skillscrafter --skillscrafter.no-ggm --run runs/no_ggm
@@ -127,7 +127,7 @@ def presets() -> dict:
                                      out="runs/base_tiny",
                                      policy=POLICY_PRESETS["tiny"]))
     return {
-        "demo": ("The README default: the whole job, 28–95 min on 2 cores, cold cache.", demo),
+        "demo": ("The README default: the whole job, 21–95 min on 2 cores, cold cache.", demo),
         "paper": ("Sized as the paper: 800 demos per simulated skill, 100 per UR5 skill.", paper),
         "tiny": ("A two-skill smoke run (tests, CI).", tiny),
     }
@@ -322,7 +322,9 @@ def parse_oracle_benchmark(ap, argv=None):
 def demo_oracle(skills, **overrides):
     """The per-skill oracle (`sc_jax.oracle.Oracle`) at the `demo` preset's data size and
     optimisation over `skills`, from `prepare_inputs`; `overrides`: other `OracleConfig`
-    fields (e.g. `out`, `episodes`). Returns `(oracle, cfg, demos)`."""
+    fields (e.g. `out`, `episodes`). Returns `(oracle, cfg, demos)`. The preset's weight EMA
+    comes with it since 1e51fdf: the analysis reports made before are of the last iterate
+    (`ema=0.0` among the overrides reproduces them)."""
     from sc_jax.oracle import Oracle, config_for
 
     cfg, demos = prepare_inputs("demo", skills)

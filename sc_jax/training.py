@@ -55,8 +55,9 @@ class TrainConfig:
     seed: int = 0
     shard: bool = True  # split each minibatch over the host devices
     # Decay d of an exponential moving average of the trainable weights, taken as the stage's
-    # result instead of the last iterate (`with_ema`); 0: the last iterate (SPEC §7). An
-    # addition to SPEC, off by default: measured on the oracle in `reports/ema_oracle.md`.
+    # result instead of the last iterate (`with_ema`); 0: the last iterate (SPEC §7, this
+    # default and the `paper` preset's). A departure from SPEC that the `demo` preset takes
+    # (0.99, `train.presets`): measured in `reports/ema_oracle.md`.
     ema: float = 0.0
 
     def __post_init__(self):

@@ -72,6 +72,10 @@ def test_summary_pools_seeds_and_averages_stream_skills(tmp_path):
     text = oracle.write_report(cfg, "b")
     assert "| S1 | " in text and "50.0 / 70.0" in text and "| S17 | " in text
     assert (tmp_path / "r.md").read_text() == text
+    # The header says whether the LoRAs are the last iterate or an EMA of the weights.
+    assert "rank 8, the last iterate)" in text
+    ema = oracle.write_report(dataclasses.replace(cfg, ema=0.99), "b")
+    assert "rank 8, the EMA of the weights at decay 0.99)" in ema
 
 
 def test_ur5_skills_take_their_own_data_size():
