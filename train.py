@@ -167,9 +167,10 @@ def load_run(run: str | Path) -> tuple[RunConfig, dict]:
 LATER_FIELDS = {("data", "action_noise"): 0.0, ("train", "ema"): 0.0}
 
 
-def stream_hash(cfg: RunConfig) -> str:
-    """Hash of everything that decides the stream's numbers (not paths, resume, progress)."""
-    d = config_dict(cfg)
+def hashed_config(d: dict) -> dict:
+    """The part of a `config_dict` that decides the stream's numbers (not paths, resume,
+    progress), with the `LATER_FIELDS` at their defaults left out: what `stream_hash` hashes."""
+    d = json.loads(json.dumps(d))  # a deep copy
     for k in ("run", "resume", "overwrite", "progress", "final_eval", "eval_skills",
               "text_cache", "workers", "method_processes"):
         d.pop(k, None)
@@ -178,7 +179,30 @@ def stream_hash(cfg: RunConfig) -> str:
     for (section, name), default in LATER_FIELDS.items():
         if d[section].get(name, default) == default:
             d[section].pop(name, None)
-    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+    return d
+
+
+def stream_hash(cfg: RunConfig) -> str:
+    """Hash of everything that decides the stream's numbers (`hashed_config`)."""
+    return hashlib.sha256(json.dumps(hashed_config(config_dict(cfg)), sort_keys=True)
+                          .encode()).hexdigest()[:16]
+
+
+def config_changes(old: dict, new: dict) -> list[str]:
+    """`field old → new` for each field of `hashed_config` that differs between two
+    `config_dict`s (a `LATER_FIELDS` field missing from one counts as its default)."""
+    def flat(d: dict, prefix: str = "") -> dict:
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
+        return out
+
+    a, b = flat(hashed_config(old)), flat(hashed_config(new))
+    for (section, name), default in LATER_FIELDS.items():
+        a.setdefault(f"{section}.{name}", default)
+        b.setdefault(f"{section}.{name}", default)
+    return [f"{k} {a.get(k, '(absent)')} → {b.get(k, '(absent)')}"
+            for k in sorted(a.keys() | b.keys()) if a.get(k) != b.get(k)]
 
 
 class Log:
@@ -478,9 +502,15 @@ def train(cfg: RunConfig) -> int:
             shutil.rmtree(run)
             progress = None
         elif progress.get("stream_hash") != h:
+            try:
+                changed = config_changes(progress["config"], config_dict(cfg))
+            except (KeyError, TypeError, AttributeError):  # a progress.json of another layout
+                changed = []
             print(f"error: {run} was started with another configuration (stream hash "
-                  f"{progress.get('stream_hash')} != {h}); resume it with the same options, "
-                  "or use --overwrite / another --run", file=sys.stderr)
+                  f"{progress.get('stream_hash')} != {h}"
+                  + (f"; its run → this command: {', '.join(changed)}" if changed else "")
+                  + "); resume it with the same options, or use --overwrite / another --run",
+                  file=sys.stderr)
             return 2
     else:
         progress = None

@@ -334,6 +334,31 @@ def test_demonstrations_are_reused_only_if_made_as_configured():
         demo, data=dataclasses.replace(demo.data, action_noise=0.2))) != "7d8e0b24aa05457f"
 
 
+def test_resuming_another_configuration_says_what_differs(tmp_path, capsys):
+    """A run started with the last iterate (made before the `demo` preset's EMA) is refused by
+    `--resume` under the preset, before any work, and the error names the changed fields."""
+    demo = train_mod.presets()["demo"][1]
+    old = dataclasses.replace(demo, run=str(tmp_path / "run"), seed=4,
+                              train=dataclasses.replace(demo.train, ema=0.0))
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "progress.json").write_text(json.dumps(
+        {"stream_hash": train_mod.stream_hash(old), "config": train_mod.config_dict(old),
+         "methods": {}}))
+    new = dataclasses.replace(demo, run=old.run, seed=4, resume=True, workers=3)
+    assert train_mod.train(new) == 2
+    err = capsys.readouterr().err
+    assert "was started with another configuration" in err
+    assert "its run → this command: train.ema 0.0 → 0.99)" in err  # not workers: not hashed
+    d_old, d_new = train_mod.config_dict(old), train_mod.config_dict(new)
+    assert train_mod.config_changes(d_old, d_new) == ["train.ema 0.0 → 0.99"]
+    assert train_mod.config_changes(d_old, d_old) == []
+    # A config stored before a later field existed counts it at its default.
+    del d_old["data"]["action_noise"]
+    noisy = dataclasses.replace(old, data=dataclasses.replace(old.data, action_noise=0.2))
+    assert train_mod.config_changes(d_old, train_mod.config_dict(noisy)) == [
+        "data.action_noise 0.0 → 0.2"]
+
+
 def test_existing_run_needs_resume_or_overwrite(toy):
     cfg, _ = toy
     assert train_mod.train(cfg) == 2  # refuses to clobber
