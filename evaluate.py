@@ -301,6 +301,7 @@ def oracle_comparison(runs: list[str], oracle: str) -> str:
     import numpy as np
 
     import train as train_mod
+    from sc_jax import oracle as oracle_lib
 
     def ratio(a: float, o: float) -> str:
         return f"{a / o:.2f}" if o > 0 else "n/a"
@@ -317,15 +318,11 @@ def oracle_comparison(runs: list[str], oracle: str) -> str:
         odir = Path(oracle) / f"seed{seed}"
         missing = [s for s in stream if not (odir / s / "eval.json").exists()]
         if missing:
-            t = cfg.train
+            want = oracle_lib.config_for(cfg.data, cfg.train, base=cfg.pretrain.out,
+                                         seeds=(seed,), skills=tuple(missing), out=oracle)
             raise FileNotFoundError(
                 f"{odir} has no oracle of {', '.join(missing)} ({r} is of seed {seed}); train "
-                f"them as the run trains its stages: `python -m sc_jax.oracle --base "
-                f"{cfg.pretrain.out} --demos {cfg.data.root} --train-episodes "
-                f"{cfg.data.sim_episodes} --real-train-episodes {cfg.data.real_episodes} "
-                f"--epochs {t.epochs} --lr {t.lr:g} --batch-size {t.batch_size}"
-                f"{f' --ema {t.ema:g}' if t.ema else ''} --seeds {seed} --skills "
-                f"{' '.join(missing)} --out {oracle}`")
+                f"them as the run trains its stages: `{oracle_lib.command(want)}`")
         orc = {s: json.loads((odir / s / "eval.json").read_text()) for s in stream}
         for s in stream:
             why = _oracle_mismatch(cfg, s, odir)

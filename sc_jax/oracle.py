@@ -72,6 +72,24 @@ def config_for(data, train, **overrides) -> OracleConfig:
                            **overrides})
 
 
+def command(cfg: OracleConfig) -> str:
+    """The `python -m sc_jax.oracle` command line that trains `cfg`: its fields that differ
+    from `OracleConfig`'s defaults, as the tyro options of `main`."""
+    default, words = OracleConfig(), []
+    for f in dataclasses.fields(OracleConfig):
+        v = getattr(cfg, f.name)
+        if v == getattr(default, f.name):
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(v, bool):
+            words.append(flag if v else flag.replace("--", "--no-", 1))
+        elif isinstance(v, tuple):
+            words += [flag, *map(str, v)]
+        else:
+            words += [flag, f"{v:g}" if isinstance(v, float) else str(v)]
+    return "python -m sc_jax.oracle " + " ".join(words)
+
+
 def episode_key(seed: int, skill: str):
     """The PRNG key of the evaluation episodes of `skill` for oracle seed `seed`."""
     import jax
