@@ -142,7 +142,6 @@ class Oracle:
 
     def __init__(self, cfg: OracleConfig):
         import jax
-        import optax
 
         from sc_jax import knowledge, pretrain, training
         from sc_jax import policy as policy_lib
@@ -155,7 +154,7 @@ class Oracle:
         # copied `runs/base_demo` retrained every cached LoRA).
         self.base_id = knowledge.tree_hash(self.params)[:16]
         self.encoder = text_lib.TextEncoder(cache_path=cfg.text_cache)
-        self.opt = training.with_ema(optax.adam(cfg.lr), cfg.ema)
+        self.opt = training.make_optimizer(cfg)  # Adam at cfg.lr, the EMA of cfg.ema
         self.loss = training.bc_loss(self.policy, train="adapters")
         self.epoch = training.make_train_epoch(self.loss, self.opt, cfg.batch_size,
                                                mesh=training.host_mesh())

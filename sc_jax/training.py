@@ -351,8 +351,9 @@ def ema_params(state: TrainState, decay: float) -> Any:
     return jax.tree.map(lambda a: a * c, m)
 
 
-def make_optimizer(train: TrainConfig) -> optax.GradientTransformation:
-    """The configured optimiser: Adam at `train.lr` (SPEC §7), with the EMA of `train.ema`."""
+def make_optimizer(train) -> optax.GradientTransformation:
+    """The configured optimiser: Adam at `train.lr` (SPEC §7), with the EMA of `train.ema`.
+    `train`: a `TrainConfig`, or any config with those two fields (`oracle.OracleConfig`)."""
     return with_ema(optax.adam(train.lr), train.ema)
 
 

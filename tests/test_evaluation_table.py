@@ -127,7 +127,9 @@ def _fake_run(root, name, seed, asr, base_hash="ab" * 32, ema=0.0):
     return str(run)
 
 
-def _fake_oracle(root, seed, success, base="ab" * 8, epochs=10, ema=None):
+def _fake_oracle(root, seed, success, base="ab" * 8, epochs=10, ema=None, episodes=None):
+    """Oracle caches as `sc_jax.oracle` leaves them; `episodes`: each skill's demonstrations
+    (default: the fake run's, 100 per Franka and 50 per UR5 skill)."""
     import json
 
     for s, p in success.items():
@@ -138,7 +140,8 @@ def _fake_oracle(root, seed, success, base="ab" * 8, epochs=10, ema=None):
         # As `Oracle.adapter_config` writes it: "ema" only when set.
         train = {"epochs": epochs, "lr": 1e-3, "batch_size": 32, **({"ema": ema} if ema else {})}
         (d / "adapter" / "config.json").write_text(json.dumps(
-            {"config": {"data": {"episodes": 100}, "train": train}}))
+            {"config": {"data": {"episodes": episodes or (50 if s in ("S13", "S14") else 100)},
+                        "train": train}}))
 
 
 def test_compare_against_the_oracle_of_each_runs_seed(tmp_path, capsys):
@@ -193,6 +196,16 @@ def test_compare_against_the_oracle_of_each_runs_seed(tmp_path, capsys):
     _fake_oracle(tmp_path / "ema", 0, {"S1": 0.4, "S2": 0.2}, ema=0.99)
     with pytest.raises(ValueError, match=r"not trained as .*: ema 0.99 \(run 0.0\)"):
         evaluate.oracle_comparison([a], str(tmp_path / "ema"))
+    # The demonstrations are counted by embodiment: a UR5 skill's oracle trains on the run's
+    # 50, a Franka skill's on its 100.
+    c = _fake_run(tmp_path, "c", 0, {"S1": 0.5, "S13": 0.1})
+    _fake_oracle(tmp_path / "ur5", 0, {"S1": 0.4, "S13": 0.2})
+    assert "| c/skillscrafter | 0 | 2 | 30.0 | 30.0 | 1.00 | 200 |" in evaluate.oracle_comparison(
+        [c], str(tmp_path / "ur5"))
+    _fake_oracle(tmp_path / "ur5_100", 0, {"S1": 0.4, "S13": 0.2}, episodes=100)
+    with pytest.raises(ValueError, match=r"S13 was not trained as .*: demonstrations 100 "
+                                         r"\(run 50\)"):
+        evaluate.oracle_comparison([c], str(tmp_path / "ur5_100"))
     # A run whose knowledge base is gone is compared, and its base said to be unchecked.
     import shutil
 

@@ -329,9 +329,12 @@ def test_demonstrations_are_reused_only_if_made_as_configured():
     assert train_mod.stream_hash(dataclasses.replace(
         presets["demo"][1], train=dataclasses.replace(presets["demo"][1].train, ema=0.0))) == \
         "c491a8d7970f2536"
+    # A later field off its default enters the hash, and is the one change named.
     demo = presets["demo"][1]
-    assert train_mod.stream_hash(dataclasses.replace(
-        demo, data=dataclasses.replace(demo.data, action_noise=0.2))) != "7d8e0b24aa05457f"
+    noisy = dataclasses.replace(demo, data=dataclasses.replace(demo.data, action_noise=0.2))
+    assert train_mod.stream_hash(noisy) != train_mod.stream_hash(demo)
+    assert train_mod.config_changes(train_mod.config_dict(demo), train_mod.config_dict(noisy)) \
+        == ["data.action_noise 0.0 → 0.2"]
 
 
 def test_resuming_another_configuration_says_what_differs(tmp_path, capsys):
