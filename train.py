@@ -333,13 +333,35 @@ def oracle_benchmark_parser(doc: str, skills: list[str]):
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--out", default="runs/oracle_demo", help="the oracle's cache directory")
     ap.add_argument("--out-json", default=None, help="also write the summary and rows here")
+    add_ema_option(ap)
     return ap
+
+
+def add_ema_option(ap) -> None:
+    """`--ema D` of the benchmarks on `demo_oracle`: the oracle's weight EMA (`OracleConfig.ema`);
+    unset, the `demo` preset's. `--ema 0` trains the last iterate, as the analysis reports made
+    before 1e51fdf did (their commands then reproduce)."""
+    ap.add_argument("--ema", type=float, default=None,
+                    help="EMA decay of the oracle's LoRA weights (default: the demo preset's; "
+                         "0: the last iterate, as the reports made before 1e51fdf)")
+
+
+def ema_override(args) -> dict:
+    """`{"ema": args.ema}` for `demo_oracle` when `--ema` was given, else `{}`; refuses a decay
+    outside [0, 1)."""
+    if args.ema is None:
+        return {}
+    if not 0.0 <= args.ema < 1.0:
+        raise SystemExit(f"--ema must lie in [0, 1), got {args.ema}")
+    return {"ema": args.ema}
 
 
 def parse_oracle_benchmark(ap, argv=None):
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be positive")
+    if args.ema is not None and not 0.0 <= args.ema < 1.0:
+        ap.error(f"--ema must lie in [0, 1), got {args.ema}")
     return args
 
 

@@ -59,7 +59,11 @@ def main() -> None:
     ap.add_argument("--labels", choices=("all", "first"), default="all",
                     help="collected rows: train on the whole chunk and trace, or the first action")
     ap.add_argument("--out", default=None, help="also write the summary and rows (JSON) here")
+    import train
+
+    train.add_ema_option(ap)
     args = ap.parse_args()
+    train.ema_override(args)  # a bad --ema fails before any work
     if args.iterations < 1 or args.collect < 1 or args.episodes < 1:
         ap.error("--iterations, --collect and --episodes must be positive")
     if not 0.0 <= args.beta <= 1.0:
@@ -73,13 +77,13 @@ def main() -> None:
     import numpy as np
 
     import tasks
-    import train
     from sc_jax import agent, training
     from sc_jax import policy as policy_lib
     from sc_jax.oracle import episode_key, train_epochs
     from tasks import dataset, runner
 
-    o, cfg, demos_all = train.demo_oracle(args.skills)  # the demo's training sets
+    # The demo's training sets.
+    o, cfg, demos_all = train.demo_oracle(args.skills, **train.ema_override(args))
     ocfg = o.cfg
     learner = agent.make_agent(o.policy, ocfg.replan_every)
 

@@ -34,7 +34,11 @@ def main() -> None:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--out", default=None, help="also write the summary JSON here")
+    import train
+
+    train.add_ema_option(ap)
     args = ap.parse_args()
+    train.ema_override(args)  # a bad --ema fails before any work
     if "constant" not in args.schedules:
         ap.error("--schedules must include constant (the baseline)")
 
@@ -47,11 +51,10 @@ def main() -> None:
     import optax
 
     import tasks
-    import train
     from sc_jax.oracle import episode_key, train_episodes
     from tasks import dataset, runner
 
-    o, cfg, _ = train.demo_oracle(args.skills)
+    o, cfg, _ = train.demo_oracle(args.skills, **train.ema_override(args))
     t, ocfg = cfg.train, o.cfg
 
     def optimizer(name: str, steps: int):

@@ -74,7 +74,8 @@ def main() -> None:
     from sc_jax.oracle import episode_key
     from tasks import runner
 
-    o, _, _ = train.demo_oracle(args.skills, out=args.out, episodes=args.episodes)
+    o, _, _ = train.demo_oracle(args.skills, out=args.out, episodes=args.episodes,
+                                 **train.ema_override(args))
     decodes = args.decodes or [o.policy.decode]
 
     def name(m, dec):

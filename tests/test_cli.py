@@ -64,3 +64,22 @@ def test_no_two_options_share_a_help_text(cli, capsys, monkeypatch):
             by_text.setdefault(body, []).append(option)
     shared = {t[:60]: opts for t, opts in by_text.items() if len(opts) > 1}
     assert not shared, shared
+
+
+def test_oracle_benchmarks_take_the_presets_ema_unless_told(capsys):
+    """The benchmarks on `train.demo_oracle` train the `demo` preset's EMA oracle; `--ema 0`
+    gives the last iterate of the reports made before it, and a decay outside [0, 1) is refused
+    by the parser, before any work."""
+    ap = train_mod.oracle_benchmark_parser("doc", ["S3"])
+    args = train_mod.parse_oracle_benchmark(ap, [])
+    assert args.ema is None and train_mod.ema_override(args) == {}
+    preset = train_mod.presets()["demo"][1]
+    assert oracle.config_for(preset.data, preset.train, **train_mod.ema_override(args)).ema \
+        == preset.train.ema == 0.99
+    args = train_mod.parse_oracle_benchmark(ap, ["--ema", "0"])
+    assert oracle.config_for(preset.data, preset.train, **train_mod.ema_override(args)).ema == 0.0
+    for bad in ("1", "-0.1"):
+        with pytest.raises(SystemExit) as exit_:
+            train_mod.parse_oracle_benchmark(ap, ["--ema", bad])
+        assert exit_.value.code == 2
+        assert f"--ema must lie in [0, 1), got {float(bad)}" in capsys.readouterr().err
