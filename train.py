@@ -392,11 +392,18 @@ def make_method(name: str, cfg: RunConfig, params, pc, encoder):
 
 def stage_key(cfg: RunConfig, method: str, t: int):
     """The PRNG key of `method`'s stage `t` (0-based) of the stream: its initialisation and
-    training draws. Evaluation episodes use `sc_jax.evaluation.episode_key`."""
+    training draws. Evaluation episodes use `sc_jax.evaluation.episode_key`.
+
+    The method is folded in by its place in `METHODS`, not in `cfg.methods`: a run of a subset
+    (`--methods seqft`) or another order learns each method as the run of all of them does.
+    The presets list `METHODS` in its order, so their keys are those of the runs made when the
+    place in `cfg.methods` was folded in (until 2026-12-24)."""
     import jax
 
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
     return jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.seed),
-                                                 list(cfg.methods).index(method)), t)
+                                                 METHODS.index(method)), t)
 
 
 def run_stream(cfg: RunConfig, name: str, method, demos: dict, pc, encoder, run: Path,

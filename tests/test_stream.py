@@ -337,6 +337,26 @@ def test_demonstrations_are_reused_only_if_made_as_configured():
         == ["data.action_noise 0.0 → 0.2"]
 
 
+def test_a_methods_stage_keys_do_not_depend_on_the_other_methods_run():
+    """`--methods seqft` learns Seq-FT as the run of both methods does; the presets' keys are
+    the seed folded with the method's place in their methods list, then with the stage."""
+    demo = train_mod.presets()["demo"][1]
+    assert demo.methods == ("skillscrafter", "seqft")
+    data = lambda k: jax.random.key_data(k).tolist()  # noqa: E731
+    for seed in (0, 3):
+        cfg = dataclasses.replace(demo, seed=seed)
+        for i, name in enumerate(demo.methods):
+            for t in (0, 5):
+                want = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), i), t)
+                assert data(train_mod.stage_key(cfg, name, t)) == data(want)
+        for only in (("seqft",), ("seqft", "skillscrafter")):
+            sub = dataclasses.replace(cfg, methods=only)
+            assert data(train_mod.stage_key(sub, "seqft", 5)) == \
+                data(train_mod.stage_key(cfg, "seqft", 5))
+    with pytest.raises(ValueError, match="unknown method 'ewc'"):
+        train_mod.stage_key(demo, "ewc", 0)
+
+
 def test_resuming_another_configuration_says_what_differs(tmp_path, capsys):
     """A run started with the last iterate (made before the `demo` preset's EMA) is refused by
     `--resume` under the preset, before any work, and the error names the changed fields."""
