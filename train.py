@@ -305,7 +305,7 @@ def ensure_demos(cfg: RunConfig, log: Log) -> dict:
             for sid in cfg.stream}
 
 
-METHODS = ("skillscrafter", "seqft")  # what `--methods` can name
+METHODS = ("skillscrafter", "seqft", "lwf")  # what `--methods` can name (append only: `stage_key`)
 
 
 def prepare_inputs(preset: str, skills) -> tuple[RunConfig, dict]:
@@ -380,14 +380,15 @@ def demo_oracle(skills, **overrides):
 
 
 def make_method(name: str, cfg: RunConfig, params, pc, encoder):
-    from sc_jax.methods import SeqFT, SkillsCrafter
+    from sc_jax.methods import LwF, SeqFT, SkillsCrafter
 
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
     if name == "skillscrafter":
         return SkillsCrafter(cfg.skillscrafter, pc, params, cfg.train, encoder,
                              progress=cfg.progress)
-    return SeqFT(pc, params, cfg.train, encoder, progress=cfg.progress)
+    return {"seqft": SeqFT, "lwf": LwF}[name](pc, params, cfg.train, encoder,
+                                             progress=cfg.progress)
 
 
 def stage_key(cfg: RunConfig, method: str, t: int):

@@ -439,16 +439,23 @@ def bc_loss(config: policy_lib.PolicyConfig, *, train: str = "adapters",
         params, adapters = (frozen, trainable) if train == "adapters" else (trainable, None)
         logits, aux = policy_lib.apply(params, adapters, gates, batch.obs,
                                                batch.instruction, config=config)
-        nll = policy_lib.batch_nll(logits, batch.actions, batch.valid, config)
-        acc = jax.vmap(policy_lib.token_accuracy)(logits, batch.actions, batch.valid)
-        metrics = {"nll": weighted_mean(nll, batch.weight),
-                   "token_acc": weighted_mean(acc, batch.weight)}
-        loss = metrics["nll"]
-        if trace_weight:
-            tr = jax.vmap(functools.partial(policy_lib.trace_loss, config=config))(
-                aux["trace"], batch.trace, batch.trace_valid)
-            metrics["trace"] = weighted_mean(tr, batch.weight)
-            loss = loss + trace_weight * metrics["trace"]
-        return loss, metrics
+        return bc_terms(logits, aux, batch, config, trace_weight)
 
     return loss_fn
+
+
+def bc_terms(logits: jax.Array, aux: dict, batch: Batch, config: policy_lib.PolicyConfig,
+             trace_weight: float = 0.0) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """`bc_loss`'s `(loss, metrics)` from the policy's output on `batch` (`policy.apply`'s
+    logits and aux), for a loss that adds its own terms to it (`methods.lwf`)."""
+    nll = policy_lib.batch_nll(logits, batch.actions, batch.valid, config)
+    acc = jax.vmap(policy_lib.token_accuracy)(logits, batch.actions, batch.valid)
+    metrics = {"nll": weighted_mean(nll, batch.weight),
+               "token_acc": weighted_mean(acc, batch.weight)}
+    loss = metrics["nll"]
+    if trace_weight:
+        tr = jax.vmap(functools.partial(policy_lib.trace_loss, config=config))(
+            aux["trace"], batch.trace, batch.trace_valid)
+        metrics["trace"] = weighted_mean(tr, batch.weight)
+        loss = loss + trace_weight * metrics["trace"]
+    return loss, metrics

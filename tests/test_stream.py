@@ -681,3 +681,75 @@ def test_rollout_actions_equal_the_policy_applied_to_the_recorded_observations()
             for j in range(every):
                 live = res.length > t + j
                 np.testing.assert_allclose(act[live, t + j], plan[live, j], atol=1e-4)
+
+
+def test_distillation_kl_matches_numpy():
+    """LwF's KL (SPEC §8) against NumPy: KL(softmax(t/T) ‖ softmax(s/T)) per action token,
+    the masked mean over valid steps; zero when student and teacher agree."""
+    from sc_jax.methods.lwf import distillation_kl
+
+    rng = np.random.default_rng(0)
+    s, t = (rng.normal(0, 3, (4, 5, 256)).astype(np.float32) for _ in range(2))
+    valid = np.array([1, 1, 0, 1], np.float32)
+
+    def np_kl(s, t, valid, temp):
+        def log_softmax(x):
+            x = x.astype(np.float64) / temp
+            m = x.max(-1, keepdims=True)
+            return x - m - np.log(np.exp(x - m).sum(-1, keepdims=True))
+
+        lp, lq = log_softmax(t), log_softmax(s)
+        kl = (np.exp(lp) * (lp - lq)).sum(-1)  # [4, 5]
+        return (kl * valid[:, None]).sum() / (5 * valid.sum())
+
+    for temp in (1.0, 2.0):
+        got = float(distillation_kl(jnp.asarray(s), jnp.asarray(t), jnp.asarray(valid), temp))
+        np.testing.assert_allclose(got, np_kl(s, t, valid, temp), rtol=1e-5)
+        assert got > 0
+    assert abs(float(distillation_kl(jnp.asarray(s), jnp.asarray(s), jnp.asarray(valid)))) < 1e-6
+    # A sample with no valid step contributes 0, not NaN.
+    assert float(distillation_kl(jnp.asarray(s), jnp.asarray(t), jnp.zeros(4))) == 0.0
+
+
+def test_lwf_is_seqft_distilled_from_its_last_adapter(two_stage_data, encoder, tmp_path):
+    """LwF-LoRA: its first stage is Seq-FT's; its loss is Seq-FT's NLL plus the KL to the
+    teacher (zero, with a zero gradient, at the teacher itself); its second stage stays closer
+    to the teacher on the batches it trains on than Seq-FT's does; it saves and loads."""
+    from sc_jax.methods import LwF, SeqFT
+    from sc_jax.methods.lwf import lwf_loss
+
+    cfg, params, data = two_stage_data
+    pc = cfg.pretrain.policy
+    tc = dataclasses.replace(cfg.train, lr=1e-3)
+    lwf, seqft = (M(pc, params, tc, encoder, progress=False) for M in (LwF, SeqFT))
+    for m in (lwf, seqft):
+        m.learn(0, data["S13"], jax.random.key(7))
+    for a, b in zip(jax.tree.leaves(lwf.adapters), jax.tree.leaves(seqft.adapters), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+    teacher = lwf.adapters
+    batch = training.gather(data["S1"].samples, jnp.arange(32))
+    key = jax.random.key(8)
+    frozen = {"base": params, "teacher": teacher}
+    (loss, m), g = jax.value_and_grad(lwf_loss(pc), has_aux=True)(teacher, frozen, batch, key)
+    (nll, _), g_nll = jax.value_and_grad(training.bc_loss(pc), has_aux=True)(
+        teacher, params, batch, key)
+    assert abs(float(m["kl"])) < 1e-6
+    np.testing.assert_allclose(float(loss), float(nll), rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_nll), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-7)
+
+    meta = lwf.learn(1, data["S1"], jax.random.key(9))
+    seqft.learn(1, data["S1"], jax.random.key(9))
+    assert meta["train"]["kl"] > 0
+
+    def kl_to_teacher(adapters) -> float:
+        return float(lwf_loss(pc)(adapters, frozen, batch, key)[1]["kl"])
+
+    assert kl_to_teacher(lwf.adapters) < kl_to_teacher(seqft.adapters)
+    lwf.save(tmp_path / "kb")
+    back = train_mod.make_method("lwf", dataclasses.replace(cfg, train=tc), params, pc, encoder)
+    back.load(tmp_path / "kb")
+    assert back.describe()["temperature"] == 2.0 and len(back.kb) == 2
+    for a, b in zip(jax.tree.leaves(back.adapters), jax.tree.leaves(lwf.adapters), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

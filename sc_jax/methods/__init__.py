@@ -1,13 +1,15 @@
 """Continual-learning methods over the skill stream, behind one interface (`base`).
 
 - `skillscrafter` — the paper's method and its ablations (SPEC §2–5);
-- `seqft` — Seq-FT, one adapter fine-tuned through the stream (the forgetting control).
+- `seqft` — Seq-FT, one adapter fine-tuned through the stream (the forgetting control);
+- `lwf` — LwF-LoRA, Seq-FT distilled from its own adapter after the previous skill (SPEC §8).
 Another baseline of SPEC §8 is one more module implementing `base.ContinualMethod`.
 """
 
 from sc_jax.methods.base import ContinualMethod, StageData, evaluate, stage_data
+from sc_jax.methods.lwf import LwF
 from sc_jax.methods.seqft import SeqFT
 from sc_jax.methods.skillscrafter import SkillsCrafter, SkillsCrafterConfig
 
-__all__ = ["ContinualMethod", "SeqFT", "SkillsCrafter", "SkillsCrafterConfig", "StageData",
+__all__ = ["ContinualMethod", "LwF", "SeqFT", "SkillsCrafter", "SkillsCrafterConfig", "StageData",
            "evaluate", "stage_data"]

@@ -27,6 +27,7 @@ from tasks.core import SkillEnv
 
 class SeqFT:
     name = "seqft"
+    label = "seq-ft"  # the progress bars'
 
     def __init__(self, pc: policy_lib.PolicyConfig, base_params: Any,
                  train: training.TrainConfig, encoder: TextEncoder, *, progress: bool = True):
@@ -54,9 +55,10 @@ class SeqFT:
             adapters = jax.tree.map(jnp.copy, adapters)
         opt = training.make_optimizer(self.train_cfg)
         state = training.init_state(adapters, opt)
-        state, history = training.fit(_epoch_fn(self.pc, self.train_cfg), state, self.base,
-                                      data.samples, k_train, self.train_cfg.epochs,
-                                      progress=self.progress, desc=f"{data.skill_id} seq-ft")
+        epoch, frozen = self.epoch_and_frozen()
+        state, history = training.fit(epoch, state, frozen, data.samples, k_train,
+                                      self.train_cfg.epochs, progress=self.progress,
+                                      desc=f"{data.skill_id} {self.label}")
         meta = {"stage": stage, "demos": data.num_demos, "samples": int(data.samples.count),
                 "train": history[-1] if history else {},
                 "seconds": float(sum(h["seconds"] for h in history))}
@@ -66,6 +68,10 @@ class SeqFT:
             base.constant_gates(self.pc), np.zeros((1, 1), np.float32), list(data.phrasings),
             meta))
         return meta
+
+    def epoch_and_frozen(self) -> tuple[Any, Any]:
+        """The compiled epoch of the next stage and its frozen argument (the base)."""
+        return _epoch_fn(self.pc, self.train_cfg), self.base
 
     def agent_params(self) -> dict:
         if self.adapters is None:
