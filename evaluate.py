@@ -165,7 +165,7 @@ def evaluate_run(run: str | Path, *, episodes: int = 200, seed: int | None = Non
         done = [s["skill"] for s in stages]
         r = {"final": final, "summary": evaluation.summarize(final, sr_gt, done),
              "stages": stages, "provenance": rec["provenance"]}
-        if name == "skillscrafter":
+        if all(e.get("weights_mean") is not None for e in final.values()):  # routing methods
             w, acc, rows = evaluation.routing_matrix(final, done)
             r["routing"] = {"matrix": w.tolist(), "rows": rows}
             r["routing_accuracy"] = acc

@@ -69,11 +69,39 @@ def orthogonal_penalty_tree(
       prev_tree: adapters of earlier skills, every `B: [T, out, r]` (a leading skill axis).
       cur_tree: the current skill's adapters, same structure, every `B: [out, r]`.
     """
+    return _tree_sum(prev_tree, cur_tree,
+                     lambda p, c: orthogonal_penalty(p.B, c.B, eps, mode))
+
+
+def a_overlap_penalty(A_prev: jax.Array, A_t: jax.Array) -> jax.Array:
+    """O-LoRA's penalty of one adapted map (SPEC §8): `Σ_i Σ_jk |(A_i A_tᵀ)_jk|`, the entrywise
+    L1 norm of the new skill's A against each earlier skill's A (Wang et al. 2023).
+
+    Args:
+      A_prev: `[T, r, in]` the (frozen) A of skills 1…T (T may be 0; a zero slot adds 0).
+      A_t: `[r, in]` the A being trained.
+
+    Returns:
+      scalar.
+    """
+    chex.assert_rank([A_prev, A_t], [3, 2])
+    chex.assert_equal(A_prev.shape[1:], A_t.shape)
+    return jnp.sum(jnp.abs(jnp.einsum("tja,ka->tjk", A_prev, A_t)))
+
+
+def a_overlap_penalty_tree(prev_tree: Any, cur_tree: Any) -> jax.Array:
+    """`a_overlap_penalty` summed over every adapted map and layer of an adapter pytree
+    (`prev_tree`'s `A: [T, r, in]`, `cur_tree`'s `A: [r, in]`)."""
+    return _tree_sum(prev_tree, cur_tree, lambda p, c: a_overlap_penalty(p.A, c.A))
+
+
+def _tree_sum(prev_tree: Any, cur_tree: Any, penalty) -> jax.Array:
+    """`Σ penalty(prev, cur)` over the adapters of two adapter pytrees of one structure."""
     prev = jax.tree.leaves(prev_tree, is_leaf=is_lora)
     cur = jax.tree.leaves(cur_tree, is_leaf=is_lora)
     if len(prev) != len(cur):
         raise ValueError(f"adapter trees differ: {len(prev)} vs {len(cur)} adapters")
     total = jnp.zeros((), cur[0].B.dtype) if cur else jnp.zeros(())
     for p, c in zip(prev, cur, strict=True):
-        total = total + orthogonal_penalty(p.B, c.B, eps, mode)
+        total = total + penalty(p, c)
     return total

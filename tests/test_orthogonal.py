@@ -100,3 +100,31 @@ def test_tree_version_sums_over_layers():
     np.testing.assert_allclose(float(total), expected, rtol=1e-4)
     with pytest.raises(ValueError, match="differ"):
         O.orthogonal_penalty_tree({"l0": prev["l0"]}, cur)
+
+
+def test_olora_a_penalty_matches_numpy_and_sums_over_the_tree():
+    """O-LoRA's penalty (SPEC §8): Σ_i Σ_jk |(A_i A_tᵀ)_jk| per adapted map, summed over the
+    adapter tree; zero against zero (padding) slots and for A's with orthogonal rows."""
+    rng = np.random.default_rng(5)
+    a_prev, a_t = rng.standard_normal((3, 4, 9)), rng.standard_normal((4, 9))
+    want = sum(np.abs(a_i @ a_t.T).sum() for a_i in a_prev)
+    got = O.a_overlap_penalty(jnp.asarray(a_prev, jnp.float32), jnp.asarray(a_t, jnp.float32))
+    np.testing.assert_allclose(float(got), want, rtol=1e-5)
+    padded = np.concatenate([a_prev, np.zeros((2, 4, 9))])
+    np.testing.assert_allclose(float(O.a_overlap_penalty(jnp.asarray(padded, jnp.float32),
+                                                         jnp.asarray(a_t, jnp.float32))),
+                               want, rtol=1e-5)
+    eye = np.eye(9)
+    assert float(O.a_overlap_penalty(jnp.asarray(eye[None, :4]), jnp.asarray(eye[4:8]))) == 0.0
+
+    def lo(a):
+        return L.LoRA(A=jnp.asarray(a, jnp.float32), B=jnp.zeros(a.shape[:-2] + (5, a.shape[-2])))
+
+    a2_prev, a2_t = rng.standard_normal((3, 2, 6)), rng.standard_normal((2, 6))
+    prev = {"l0": lo(a_prev), "l1": {"q": lo(a2_prev)}}
+    cur = {"l0": lo(a_t), "l1": {"q": lo(a2_t)}}
+    np.testing.assert_allclose(
+        float(O.a_overlap_penalty_tree(prev, cur)),
+        want + sum(np.abs(a_i @ a2_t.T).sum() for a_i in a2_prev), rtol=1e-5)
+    with pytest.raises(ValueError, match="differ"):
+        O.a_overlap_penalty_tree({"l0": prev["l0"]}, cur)

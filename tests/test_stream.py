@@ -753,3 +753,51 @@ def test_lwf_is_seqft_distilled_from_its_last_adapter(two_stage_data, encoder, t
     assert back.describe()["temperature"] == 2.0 and len(back.kb) == 2
     for a, b in zip(jax.tree.leaves(back.adapters), jax.tree.leaves(lwf.adapters), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_olora_trains_fresh_orthogonal_adapters_and_routes_top_1(two_stage_data, encoder):
+    """O-LoRA + SkSA: each skill's A starts at its own random init (no INA) and trains against
+    O-LoRA's A-penalty (its A overlaps the earlier A less than the same training without the
+    penalty, i.e. SkillsCrafter with no_ina, no_ggm, top and no SOT, under the same key); no
+    gates; SkSA's one-hot top-1 at test (`top`, tested with the TOP ablation); the loss adds
+    λ1 times the penalty."""
+    from sc_jax import orthogonal
+    from sc_jax.methods import OLoRA
+    from sc_jax.methods.olora import LAMBDA_1, olora_loss
+
+    cfg, params, data = two_stage_data
+    pc = cfg.pretrain.policy
+    tc = dataclasses.replace(cfg.train, lr=1e-3)
+    plain_cfg = SkillsCrafterConfig(no_ina=True, no_ggm=True, top=True, no_sot=True)
+    olora = OLoRA(SkillsCrafterConfig(), pc, params, tc, encoder, progress=False)
+    plain = SkillsCrafter(plain_cfg, pc, params, tc, encoder, progress=False)
+    assert olora.cfg == plain_cfg
+    for m in (olora, plain):
+        m.learn(0, data["S13"], jax.random.key(11))
+    key = jax.random.key(12)
+    trainable, ina, _ = olora.initialise(data["S1"], key)
+    assert ina is None and set(trainable) == {"adapters"}
+    random_init = policy_lib.init_adapters(jax.random.split(key, 3)[0], pc)
+    for got, want in zip(jax.tree.leaves(trainable), jax.tree.leaves(random_init), strict=True):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+    frozen = {"base": params, "prev": base.pad_stack([e.adapters for e in olora.kb.entries],
+                                                     16, base.zero_adapters(pc))}
+    batch = training.gather(data["S1"].samples, jnp.arange(32))
+    loss, m = olora_loss(pc)(trainable, frozen, batch, key)
+    nll, _ = training.bc_loss(pc)(trainable["adapters"], params, batch, key)
+    assert float(m["olora"]) > 0
+    np.testing.assert_allclose(float(loss), float(nll) + LAMBDA_1 * float(m["olora"]), rtol=1e-5)
+
+    meta = olora.learn(1, data["S1"], key)
+    plain.learn(1, data["S1"], key)
+    assert meta["train"]["olora"] >= 0
+
+    def overlap(m) -> float:
+        prev = jax.tree.map(lambda x: x[None], m.kb.entries[0].adapters)
+        return float(orthogonal.a_overlap_penalty_tree(prev, m.kb.entries[1].adapters))
+
+    assert overlap(olora) < overlap(plain)
+    gates = olora.agent_params()["gates"]
+    np.testing.assert_array_equal(np.asarray(gates.b[1]),
+                                  np.asarray(base.constant_gates(pc).b))

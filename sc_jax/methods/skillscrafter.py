@@ -149,16 +149,7 @@ def skillscrafter_loss(pc: policy_lib.PolicyConfig, cfg: SkillsCrafterConfig,
         logits, aux = policy_lib.apply(
             frozen["base"], adapters, trainable["gates"] if ggm else fixed_gates, batch.obs,
             batch.instruction, config=pc, gate_noise=ggm, gate_key=key if ggm else None)
-        nll = policy_lib.batch_nll(logits, batch.actions, batch.valid, pc)
-        acc = jax.vmap(policy_lib.token_accuracy)(logits, batch.actions, batch.valid)
-        m = {"nll": training.weighted_mean(nll, batch.weight),
-             "token_acc": training.weighted_mean(acc, batch.weight)}
-        loss = m["nll"]
-        if trace_weight:
-            tr = jax.vmap(functools.partial(policy_lib.trace_loss, config=pc))(
-                aux["trace"], batch.trace, batch.trace_valid)
-            m["trace"] = training.weighted_mean(tr, batch.weight)
-            loss = loss + trace_weight * m["trace"]
+        loss, m = training.bc_terms(logits, aux, batch, pc, trace_weight)
         if cfg.lam > 0:
             m["sot"] = orthogonal.orthogonal_penalty_tree(frozen["prev"], adapters,
                                                           cfg.sot_eps, cfg.sot_mode)
@@ -333,7 +324,7 @@ class SkillsCrafter:
                                          cfg.t_max, zero)}
         opt = training.make_optimizer(self.train_cfg)
         state = training.init_state(trainable, opt)
-        epoch = _epoch_fn(pc, cfg, self.train_cfg)
+        epoch = self.epoch_fn()
         state, history = training.fit(epoch, state, frozen, data.samples, k_train,
                                       self.train_cfg.epochs, progress=self.progress,
                                       desc=f"{data.skill_id} train")
@@ -348,6 +339,10 @@ class SkillsCrafter:
                                          meta))
         self._params_cache = None
         return meta
+
+    def epoch_fn(self):
+        """The compiled epoch of every stage (Eq. 3's loss; `methods.olora` swaps it)."""
+        return _epoch_fn(self.pc, self.cfg, self.train_cfg)
 
     # ----- SkSI ---------------------------------------------------------------------------
     def agent_params(self) -> dict:
