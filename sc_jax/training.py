@@ -357,6 +357,13 @@ def make_optimizer(train) -> optax.GradientTransformation:
     return with_ema(optax.adam(train.lr), train.ema)
 
 
+def stage_epoch(loss_fn: LossFn, train: TrainConfig):
+    """A continual method's compiled stage epoch: `make_train_epoch` of `loss_fn` with the
+    configured optimiser (`make_optimizer`), batch size and host sharding (`train.shard`)."""
+    return make_train_epoch(loss_fn, make_optimizer(train), train.batch_size,
+                            mesh=host_mesh() if train.shard else None)
+
+
 def make_evaluate(loss_fn: LossFn, batch_size: int = 512):
     """A jitted `evaluate(trainable, frozen, data, key) -> metrics` over all real samples.
 

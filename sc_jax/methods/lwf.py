@@ -86,7 +86,4 @@ class LwF(SeqFT):
 
 @functools.lru_cache(maxsize=8)
 def _lwf_epoch_fn(pc: policy_lib.PolicyConfig, train: training.TrainConfig):
-    mesh = training.host_mesh() if train.shard else None
-    return training.make_train_epoch(lwf_loss(pc, trace_weight=train.trace_weight),
-                                     training.make_optimizer(train), train.batch_size,
-                                     mesh=mesh)
+    return training.stage_epoch(lwf_loss(pc, trace_weight=train.trace_weight), train)

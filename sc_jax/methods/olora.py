@@ -66,7 +66,4 @@ class OLoRA(SkillsCrafter):
 
 @functools.lru_cache(maxsize=8)
 def _olora_epoch_fn(pc: policy_lib.PolicyConfig, train: training.TrainConfig):
-    mesh = training.host_mesh() if train.shard else None
-    return training.make_train_epoch(olora_loss(pc, trace_weight=train.trace_weight),
-                                     training.make_optimizer(train), train.batch_size,
-                                     mesh=mesh)
+    return training.stage_epoch(olora_loss(pc, trace_weight=train.trace_weight), train)

@@ -99,7 +99,4 @@ class SeqFT:
 
 @functools.lru_cache(maxsize=8)
 def _epoch_fn(pc: policy_lib.PolicyConfig, train: training.TrainConfig):
-    mesh = training.host_mesh() if train.shard else None
-    return training.make_train_epoch(training.bc_loss(pc, trace_weight=train.trace_weight),
-                                     training.make_optimizer(train), train.batch_size,
-                                     mesh=mesh)
+    return training.stage_epoch(training.bc_loss(pc, trace_weight=train.trace_weight), train)

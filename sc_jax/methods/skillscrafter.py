@@ -416,8 +416,5 @@ def _weights(sims: jax.Array, gamma: float, mode: str, floor: float | None) -> j
 @functools.lru_cache(maxsize=8)
 def _epoch_fn(pc: policy_lib.PolicyConfig, cfg: SkillsCrafterConfig,
               train: training.TrainConfig):
-    mesh = training.host_mesh() if train.shard else None
-    return training.make_train_epoch(skillscrafter_loss(pc, cfg, train.trace_weight),
-                                     training.make_optimizer(train), train.batch_size,
-                                     mesh=mesh)
+    return training.stage_epoch(skillscrafter_loss(pc, cfg, train.trace_weight), train)
 
