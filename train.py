@@ -348,22 +348,22 @@ def add_ema_option(ap) -> None:
                          "0: the last iterate, as the reports made before 1e51fdf)")
 
 
+def check_ema(ap, args) -> None:
+    """Refuse (through `ap.error`, before any work) an `--ema` outside [0, 1)."""
+    if args.ema is not None and not 0.0 <= args.ema < 1.0:
+        ap.error(f"--ema must lie in [0, 1), got {args.ema}")
+
+
 def ema_override(args) -> dict:
-    """`{"ema": args.ema}` for `demo_oracle` when `--ema` was given, else `{}`; refuses a decay
-    outside [0, 1)."""
-    if args.ema is None:
-        return {}
-    if not 0.0 <= args.ema < 1.0:
-        raise SystemExit(f"--ema must lie in [0, 1), got {args.ema}")
-    return {"ema": args.ema}
+    """`{"ema": args.ema}` for `demo_oracle` when `--ema` was given, else `{}`."""
+    return {} if args.ema is None else {"ema": args.ema}
 
 
 def parse_oracle_benchmark(ap, argv=None):
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be positive")
-    if args.ema is not None and not 0.0 <= args.ema < 1.0:
-        ap.error(f"--ema must lie in [0, 1), got {args.ema}")
+    check_ema(ap, args)
     return args
 
 
@@ -386,11 +386,10 @@ def make_method(name: str, cfg: RunConfig, params, pc, encoder):
 
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
-    if name in ("skillscrafter", "olora"):  # O-LoRA + SkSA: SkillsCrafter's routing options
-        return {"skillscrafter": SkillsCrafter, "olora": OLoRA}[name](
-            cfg.skillscrafter, pc, params, cfg.train, encoder, progress=cfg.progress)
-    return {"seqft": SeqFT, "lwf": LwF}[name](pc, params, cfg.train, encoder,
-                                             progress=cfg.progress)
+    cls = {"skillscrafter": SkillsCrafter, "seqft": SeqFT, "lwf": LwF, "olora": OLoRA}[name]
+    if issubclass(cls, SkillsCrafter):  # O-LoRA + SkSA too: SkillsCrafter's routing options
+        return cls(cfg.skillscrafter, pc, params, cfg.train, encoder, progress=cfg.progress)
+    return cls(pc, params, cfg.train, encoder, progress=cfg.progress)
 
 
 def stage_key(cfg: RunConfig, method: str, t: int):

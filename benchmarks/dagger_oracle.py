@@ -63,7 +63,7 @@ def main() -> None:
 
     train.add_ema_option(ap)
     args = ap.parse_args()
-    train.ema_override(args)  # a bad --ema fails before any work
+    train.check_ema(ap, args)
     if args.iterations < 1 or args.collect < 1 or args.episodes < 1:
         ap.error("--iterations, --collect and --episodes must be positive")
     if not 0.0 <= args.beta <= 1.0:

@@ -38,7 +38,7 @@ def main() -> None:
 
     train.add_ema_option(ap)
     args = ap.parse_args()
-    train.ema_override(args)  # a bad --ema fails before any work
+    train.check_ema(ap, args)
     if "constant" not in args.schedules:
         ap.error("--schedules must include constant (the baseline)")
 

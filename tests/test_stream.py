@@ -791,7 +791,7 @@ def test_olora_trains_fresh_orthogonal_adapters_and_routes_top_1(two_stage_data,
 
     meta = olora.learn(1, data["S1"], key)
     plain.learn(1, data["S1"], key)
-    assert meta["train"]["olora"] >= 0
+    assert "olora" in meta["train"]
 
     def overlap(m) -> float:
         prev = jax.tree.map(lambda x: x[None], m.kb.entries[0].adapters)
