@@ -103,7 +103,11 @@ def presets() -> dict:
     paper = RunConfig()
     # The demo departs from the paper's training hyper-parameters (lr 1e-4, 4 epochs, batch
     # 128, tuned for a 7B backbone and 800 demos): this small policy, on 100 / 50 demos, needs
-    # far more optimiser steps — lr 1e-3, batch 32, 10 epochs (see reports/oracle.md).
+    # far more optimiser steps — lr 1e-3, batch 32, 20 epochs (see reports/oracle.md). 20, not
+    # the 10 of every run before 2026-12-24 evening: at 10 the LoRA is underfit — the oracle
+    # fails on its own training scenes about as often as on new ones (S2 13 / 12%, S4 19 /
+    # 19%), and 20 epochs raise its success on fresh scenes from 24.2% to 40.5% over S2, S3,
+    # S4, S7, S13 (30 epochs: 43.9%; lr 3e-3 at 10: 31.5%), `reports/seen_scenes.md`.
     # Each stage's (and the oracle's, `sc_jax.oracle.config_for`) result is an EMA of the LoRA
     # weights at decay 0.99 instead of SPEC §7's last iterate (`training.with_ema`; `paper`
     # keeps the last iterate): on these few demonstrations the last iterate is a lottery of the
@@ -119,7 +123,7 @@ def presets() -> dict:
     demo = dataclasses.replace(
         paper, run="runs/demo", data=DataConfig(sim_episodes=100, real_episodes=50),
         pretrain=PRE["demo"], open_world_every=8,
-        train=TrainConfig(lr=1e-3, epochs=10, batch_size=32, ema=0.99))
+        train=TrainConfig(lr=1e-3, epochs=20, batch_size=32, ema=0.99))
     tiny = dataclasses.replace(  # CI: two skills, tiny everything
         paper, run="runs/tiny", stream=("S13", "S1"), episodes=16, open_world_every=2,
         eval_skills=("S13", "S1", "S17", "S18"),
