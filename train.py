@@ -339,35 +339,41 @@ def oracle_benchmark_parser(doc: str, skills: list[str]):
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--out", default="runs/oracle_demo", help="the oracle's cache directory")
     ap.add_argument("--out-json", default=None, help="also write the summary and rows here")
-    add_ema_option(ap)
+    add_oracle_options(ap)
     return ap
 
 
-def add_ema_option(ap) -> None:
-    """`--ema D` of the benchmarks on `demo_oracle`: the oracle's weight EMA (`OracleConfig.ema`);
-    unset, the `demo` preset's. `--ema 0` trains the last iterate, as the analysis reports made
-    before 1e51fdf did (their commands then reproduce)."""
+def add_oracle_options(ap) -> None:
+    """`--ema D` and `--epochs N` of the benchmarks on `demo_oracle`: the oracle's weight EMA
+    (`OracleConfig.ema`) and epochs; unset, the `demo` preset's. The analysis reports made
+    before 1e51fdf trained the last iterate (`--ema 0`) for 10 epochs, those made before 2eaa6f2
+    10 epochs (`--epochs 10`): with these their commands reproduce."""
     ap.add_argument("--ema", type=float, default=None,
                     help="EMA decay of the oracle's LoRA weights (default: the demo preset's; "
                          "0: the last iterate, as the reports made before 1e51fdf)")
+    ap.add_argument("--epochs", type=int, default=None,
+                    help="the oracle's training epochs (default: the demo preset's, 20 since "
+                         "2eaa6f2; the reports made before it: 10)")
 
 
-def check_ema(ap, args) -> None:
-    """Refuse (through `ap.error`, before any work) an `--ema` outside [0, 1)."""
+def check_oracle_options(ap, args) -> None:
+    """Refuse (through `ap.error`, before any work) an `--ema` outside [0, 1) or `--epochs` < 1."""
     if args.ema is not None and not 0.0 <= args.ema < 1.0:
         ap.error(f"--ema must lie in [0, 1), got {args.ema}")
+    if args.epochs is not None and args.epochs < 1:
+        ap.error(f"--epochs must be positive, got {args.epochs}")
 
 
-def ema_override(args) -> dict:
-    """`{"ema": args.ema}` for `demo_oracle` when `--ema` was given, else `{}`."""
-    return {} if args.ema is None else {"ema": args.ema}
+def oracle_overrides(args) -> dict:
+    """The `demo_oracle` overrides of `--ema` / `--epochs` that were given (`{}`: none)."""
+    return {k: getattr(args, k) for k in ("ema", "epochs") if getattr(args, k) is not None}
 
 
 def parse_oracle_benchmark(ap, argv=None):
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be positive")
-    check_ema(ap, args)
+    check_oracle_options(ap, args)
     return args
 
 

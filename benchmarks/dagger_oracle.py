@@ -9,7 +9,8 @@ the LoRA's capacity: more capacity fits the demonstrations better and does not s
 often. The remedy it points to is DAgger (Ross, Gordon & Bagnell 2011): run the learner, have
 the expert label the states the learner reaches, train on the aggregate. Per skill and seed,
 at the `demo` preset's data size and optimisation (the first 100 Franka / 50 UR5
-demonstrations of `data/demos`, 10 epochs, batch 32, Adam 1e-3):
+demonstrations of `data/demos`, batch 32, Adam 1e-3, the preset's epochs: 10 when its report
+was made, 20 since 2eaa6f2; `--epochs 10` reproduces it):
 
   iteration 0  the oracle itself (`Oracle.train_adapter`): the baseline, in the same run;
   iteration k  `--collect` episodes (training phrasings, new scenes) of iteration k−1's policy,
@@ -61,9 +62,9 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="also write the summary and rows (JSON) here")
     import train
 
-    train.add_ema_option(ap)
+    train.add_oracle_options(ap)
     args = ap.parse_args()
-    train.check_ema(ap, args)
+    train.check_oracle_options(ap, args)
     if args.iterations < 1 or args.collect < 1 or args.episodes < 1:
         ap.error("--iterations, --collect and --episodes must be positive")
     if not 0.0 <= args.beta <= 1.0:
@@ -83,7 +84,7 @@ def main() -> None:
     from tasks import dataset, runner
 
     # The demo's training sets.
-    o, cfg, demos_all = train.demo_oracle(args.skills, **train.ema_override(args))
+    o, cfg, demos_all = train.demo_oracle(args.skills, **train.oracle_overrides(args))
     ocfg = o.cfg
     learner = agent.make_agent(o.policy, ocfg.replan_every)
 

@@ -6,7 +6,8 @@ For every σ (σ = 0 is the baseline, measured in the same run): the skills' dem
 `demo` preset's size (100 per Franka skill, 50 per UR5 skill), generated with
 `tasks.generate --action-noise σ` into `<data>/dart<σ>/` if missing; then, per skill and seed,
 the oracle of `sc_jax.oracle` (a fresh rank-8 LoRA on the frozen base, the `demo` preset's
-optimisation: 10 epochs, lr 1e-3, batch 32; adapters cached in `<out><σ>/`) and its success
+optimisation: lr 1e-3, batch 32, its epochs — 10 when `reports/dart_oracle.md` was made, 20
+since 2eaa6f2; adapters cached in `<out><σ>/`) and its success
 over 200 held-out-phrasing episodes — the oracle's episodes (`key(seed + 1)`), the same for
 every σ. Prints one JSON line per (skill, σ, seed), then a summary JSON object, and writes a
 markdown table to `--report`.

@@ -191,7 +191,7 @@ def main() -> None:
     from tasks import runner
 
     o, _, _ = train.demo_oracle(args.skills, out=args.out, episodes=args.episodes,
-                                 **train.ema_override(args))
+                                 **train.oracle_overrides(args))
     rows = []
     for skill in args.skills:
         env = tasks.make(skill)

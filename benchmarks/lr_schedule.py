@@ -3,7 +3,8 @@
     python benchmarks/lr_schedule.py --skills S1 S3 S4 S5 S12 S13 --seeds 0 1
 
 The LoRA of `sc_jax.oracle` (a fresh rank-8 adapter on the frozen base, the `demo` preset's data
-size and optimisation: 100 Franka / 50 UR5 demonstrations, 10 epochs, batch 32, peak lr 1e-3),
+size and optimisation: 100 Franka / 50 UR5 demonstrations, the preset's epochs — 10 when its
+report was made, 20 since 2eaa6f2, `--epochs 10` reproduces it — batch 32, peak lr 1e-3),
 trained per skill and seed with each schedule — `constant` (Adam at the peak lr throughout,
 what every method uses today) is the baseline measured in the same run; `cosine` decays the
 lr from the peak to 0 over the run's optimiser steps (`optax.cosine_decay_schedule`) — from
@@ -36,9 +37,9 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="also write the summary JSON here")
     import train
 
-    train.add_ema_option(ap)
+    train.add_oracle_options(ap)
     args = ap.parse_args()
-    train.check_ema(ap, args)
+    train.check_oracle_options(ap, args)
     if "constant" not in args.schedules:
         ap.error("--schedules must include constant (the baseline)")
 
@@ -54,7 +55,7 @@ def main() -> None:
     from sc_jax.oracle import episode_key, train_episodes
     from tasks import dataset, runner
 
-    o, cfg, _ = train.demo_oracle(args.skills, **train.ema_override(args))
+    o, cfg, _ = train.demo_oracle(args.skills, **train.oracle_overrides(args))
     t, ocfg = cfg.train, o.cfg
 
     def optimizer(name: str, steps: int):

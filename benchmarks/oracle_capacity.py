@@ -5,7 +5,8 @@
 Issue 5's oracle (a fresh rank-8 LoRA per skill on the frozen base) stays far below the expert
 on some skills (S2 slide-block, S8 screw-bulb) at every data size and schedule measured. This
 trains, per skill and seed, on exactly the oracle's data, keys and optimisation (the `demo`
-preset's: the first 100 Franka / 50 UR5 demonstrations, 10 epochs, batch 32, Adam 1e-3):
+preset's: the first 100 Franka / 50 UR5 demonstrations, batch 32, Adam 1e-3, its epochs: 10 when
+`reports/oracle_capacity.md` was made, 20 since 2eaa6f2):
 
   lora8   the oracle's own LoRA (`Oracle.train_adapter`): the baseline, in the same run;
   lora32  a rank-32 LoRA (scale s = α / r kept at the oracle's 2: α = 2r), same init key;

@@ -39,13 +39,9 @@ def main() -> None:
     import train
 
     ap = train.oracle_benchmark_parser(__doc__, ["S1", "S3", "S8", "S13"])
-    ap.add_argument("--epochs", type=int, default=None,
-                    help="train the oracle this many epochs (default: the demo preset's)")
     ap.add_argument("--lr", type=float, default=None,
                     help="the oracle's Adam learning rate (default: the demo preset's)")
     args = train.parse_oracle_benchmark(ap)
-    if args.epochs is not None and args.epochs < 1:
-        ap.error("--epochs must be positive")
     if args.lr is not None and not args.lr > 0:
         ap.error("--lr must be positive")
 
@@ -59,8 +55,8 @@ def main() -> None:
     from sc_jax import oracle as oracle_lib
     from tasks import dataset, runner
 
-    more = {k: v for k, v in (("epochs", args.epochs), ("lr", args.lr)) if v is not None}
-    o, _, _ = train.demo_oracle(args.skills, out=args.out, **train.ema_override(args), **more)
+    more = {} if args.lr is None else {"lr": args.lr}
+    o, _, _ = train.demo_oracle(args.skills, out=args.out, **train.oracle_overrides(args), **more)
 
     rows = []
     for skill in args.skills:

@@ -75,7 +75,7 @@ def main() -> None:
     from tasks import runner
 
     o, _, _ = train.demo_oracle(args.skills, out=args.out, episodes=args.episodes,
-                                 **train.ema_override(args))
+                                 **train.oracle_overrides(args))
     decodes = args.decodes or [o.policy.decode]
 
     def name(m, dec):

@@ -66,20 +66,24 @@ def test_no_two_options_share_a_help_text(cli, capsys, monkeypatch):
     assert not shared, shared
 
 
-def test_oracle_benchmarks_take_the_presets_ema_unless_told(capsys):
-    """The benchmarks on `train.demo_oracle` train the `demo` preset's EMA oracle; `--ema 0`
-    gives the last iterate of the reports made before it, and a decay outside [0, 1) is refused
-    by the parser, before any work."""
+def test_oracle_benchmarks_take_the_presets_ema_and_epochs_unless_told(capsys):
+    """The benchmarks on `train.demo_oracle` train the `demo` preset's oracle (its EMA, its
+    epochs); `--ema 0` / `--epochs 10` give the last iterate / the epochs of the reports made
+    before them, and a decay outside [0, 1) or a non-positive epoch count is refused by the
+    parser, before any work."""
     ap = train_mod.oracle_benchmark_parser("doc", ["S3"])
     args = train_mod.parse_oracle_benchmark(ap, [])
-    assert args.ema is None and train_mod.ema_override(args) == {}
+    assert args.ema is None and args.epochs is None and train_mod.oracle_overrides(args) == {}
     preset = train_mod.presets()["demo"][1]
-    assert oracle.config_for(preset.data, preset.train, **train_mod.ema_override(args)).ema \
-        == preset.train.ema == 0.99
-    args = train_mod.parse_oracle_benchmark(ap, ["--ema", "0"])
-    assert oracle.config_for(preset.data, preset.train, **train_mod.ema_override(args)).ema == 0.0
-    for bad in ("1", "-0.1"):
+    cfg = oracle.config_for(preset.data, preset.train, **train_mod.oracle_overrides(args))
+    assert (cfg.ema, cfg.epochs) == (preset.train.ema, preset.train.epochs) == (0.99, 20)
+    args = train_mod.parse_oracle_benchmark(ap, ["--ema", "0", "--epochs", "10"])
+    cfg = oracle.config_for(preset.data, preset.train, **train_mod.oracle_overrides(args))
+    assert (cfg.ema, cfg.epochs, cfg.lr) == (0.0, 10, preset.train.lr)
+    for option, bad, says in (("--ema", "1", "--ema must lie in [0, 1), got 1.0"),
+                              ("--ema", "-0.1", "--ema must lie in [0, 1), got -0.1"),
+                              ("--epochs", "0", "--epochs must be positive, got 0")):
         with pytest.raises(SystemExit) as exit_:
-            train_mod.parse_oracle_benchmark(ap, ["--ema", bad])
+            train_mod.parse_oracle_benchmark(ap, [option, bad])
         assert exit_.value.code == 2
-        assert f"--ema must lie in [0, 1), got {float(bad)}" in capsys.readouterr().err
+        assert says in capsys.readouterr().err
