@@ -369,6 +369,20 @@ def oracle_overrides(args) -> dict:
     return {k: getattr(args, k) for k in ("ema", "epochs") if getattr(args, k) is not None}
 
 
+def report_summary(summary: dict, rows: list, path: str | None) -> dict:
+    """End a benchmark: `summary` with the machine and the code version added, printed as one
+    JSON line, and written with the `rows` to `path` (`{"summary", "rows"}`) when it is set."""
+    import json
+
+    from sc_jax import runtime
+
+    summary = {**summary, "machine": runtime.machine(), "code": runtime.code_version()}
+    print(json.dumps(summary))
+    if path:
+        Path(path).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+    return summary
+
+
 def parse_oracle_benchmark(ap, argv=None):
     args = ap.parse_args(argv)
     if args.episodes < 1:

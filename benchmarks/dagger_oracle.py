@@ -168,11 +168,8 @@ def main() -> None:
                "epochs": cfg.train.epochs, "batch_size": cfg.train.batch_size,
                "success": per,
                "success_mean": {it: float(np.mean([per[s][it] for s in args.skills]))
-                                for it in its},
-               "machine": runtime.machine(), "code": runtime.code_version()}
-    print(json.dumps(summary))
-    if args.out:
-        Path(args.out).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+                                for it in its}}
+    train.report_summary(summary, rows, args.out)
 
 
 if __name__ == "__main__":

@@ -261,11 +261,8 @@ def main() -> None:
 
     summary = {"skills": args.skills, "seeds": args.seeds, "episodes": args.episodes,
                "oracle_dir": args.out,
-               "mean_success": float(np.mean([r["success"] for r in rows])),
-               "machine": runtime.machine(), "code": runtime.code_version()}
-    print(json.dumps(summary))
-    if args.out_json:
-        Path(args.out_json).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+               "mean_success": float(np.mean([r["success"] for r in rows]))}
+    summary = train.report_summary(summary, rows, args.out_json)
     if args.report:
         Path(args.report).write_text(markdown(rows, summary))
 

@@ -102,11 +102,8 @@ def main() -> None:
                "success_mean": means,
                "ratio_to_constant": {n: (v / means["constant"] if means["constant"] else None)
                                      for n, v in means.items()},
-               "final_train_nll_mean": nll, "per_skill": per,
-               "machine": runtime.machine(), "code": runtime.code_version()}
-    print(json.dumps(summary))
-    if args.out:
-        Path(args.out).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+               "final_train_nll_mean": nll, "per_skill": per}
+    train.report_summary(summary, rows, args.out)
 
 
 if __name__ == "__main__":

@@ -65,10 +65,8 @@ def main() -> None:
     mean = {k: float(np.mean([r[k] for r in rows])) for k in ("oracle_test", "oracle_train",
                                                                "expert")}
     summary = {"skills": args.skills, "seeds": args.seeds, "episodes": args.episodes,
-               "mean": mean, "machine": runtime.machine(), "code": runtime.code_version()}
-    print(json.dumps(summary))
-    if args.out_json:
-        Path(args.out_json).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+               "mean": mean}
+    train.report_summary(summary, rows, args.out_json)
 
 
 if __name__ == "__main__":

@@ -114,11 +114,8 @@ def main() -> None:
     mean = {k: round(float(np.mean([r[k] for r in rows])), 1) for k in ("seen", "unseen")}
     summary = {"skills": args.skills, "seeds": args.seeds, "mean": mean,
                "oracle": {"ema": o.cfg.ema, "epochs": o.cfg.epochs, "lr": o.cfg.lr,
-                          "out": args.out},
-               "machine": runtime.machine(), "code": runtime.code_version()}
-    print(json.dumps(summary))
-    if args.out_json:
-        Path(args.out_json).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+                          "out": args.out}}
+    train.report_summary(summary, rows, args.out_json)
 
 
 if __name__ == "__main__":

@@ -118,11 +118,8 @@ def main() -> None:
                "baseline": ref if ref in modes else None,
                "mean_success": {str(m): mean(m) for m in modes},
                "mean_minus_rh": ({str(m): mean(m, rh=True) for m in modes}
-                                 if ref in modes else None),
-               "machine": runtime.machine(), "code": runtime.code_version()}
-    print(json.dumps(summary))
-    if args.out_json:
-        Path(args.out_json).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+                                 if ref in modes else None)}
+    train.report_summary(summary, rows, args.out_json)
 
 
 if __name__ == "__main__":

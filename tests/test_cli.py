@@ -6,6 +6,7 @@ its own after one documented by a comment block above it gets that block too: `-
 `--skillscrafter.sot-eps` read the SOT mode's text. No two options may share a help text.
 """
 
+import json
 import re
 
 import pytest
@@ -87,3 +88,19 @@ def test_oracle_benchmarks_take_the_presets_ema_and_epochs_unless_told(capsys):
             train_mod.parse_oracle_benchmark(ap, [option, bad])
         assert exit_.value.code == 2
         assert says in capsys.readouterr().err
+
+
+def test_report_summary_prints_and_writes_the_summary_with_machine_and_code(tmp_path, capsys):
+    """The benchmarks' common ending: one JSON line of the summary plus the machine and code
+    version, and `{"summary", "rows"}` in the file when a path is given (none otherwise)."""
+    rows = [{"skill": "S3", "seen": 75.0}]
+    out = tmp_path / "b.json"
+    got = train_mod.report_summary({"mean": {"seen": 75.0}}, rows, str(out))
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert printed == got
+    assert printed["mean"] == {"seen": 75.0}
+    assert set(printed) == {"mean", "machine", "code"}
+    assert printed["machine"]["cores"] >= 1 and "commit" in printed["code"]
+    assert json.loads(out.read_text()) == {"summary": got, "rows": rows}
+    train_mod.report_summary({"mean": 1}, rows, None)
+    assert list(tmp_path.iterdir()) == [out]
