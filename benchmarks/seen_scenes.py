@@ -49,6 +49,7 @@ def main() -> None:
 
     runtime.configure()
     import jax
+    import jax.numpy as jnp
     import numpy as np
 
     import tasks
@@ -70,12 +71,12 @@ def main() -> None:
                              "comparison needs the expert's own episodes")
         _, k = jax.random.split(jax.random.key(int(meta["seed"])))
         eps = runner.sample_episodes(env, k, batch, split="train")
-        # Generation kept the batch's successful episodes in order: the expert on it again
-        # says which (the same program and episodes: bit for bit the same outcome).
-        ctx = {"variation": jax.numpy.asarray(eps.variation),
-               "mode": jax.numpy.zeros(batch, jax.numpy.int32)}
+        # Generation kept the batch's successful episodes in order: the expert on it again, in
+        # the generator's own recorded program, says which (bit for bit the same outcome), and
+        # its first recorded observations are the demonstrations' first rows.
+        ctx = {"variation": jnp.asarray(eps.variation), "mode": jnp.zeros(batch, jnp.int32)}
         expert = runner.rollout(runner.scripted_policy(env), env, k, batch, env.max_episode_steps,
-                                episodes=eps, context=ctx)
+                                episodes=eps, context=ctx, record=True)
         ok_expert = np.asarray(expert.success) & ~np.asarray(expert.nan)
         seen = np.flatnonzero(ok_expert)[:n]
         if len(seen) < n or n >= batch:
@@ -85,19 +86,17 @@ def main() -> None:
         if [eps.instruction[i] for i in seen] != list(meta["instructions"][:n]):
             raise SystemExit(f"{skill}: the re-drawn instructions differ from the "
                              "demonstrations'; the batch is not theirs")
-        # The first observation of each seen episode against its demonstration's first row.
-        rec = runner.rollout(runner.scripted_policy(env), env, k, batch, 1, episodes=eps,
-                             context=ctx, record=True)
         starts = demos.episode_start[:n]
-        diff = max(float(np.abs(rec.trajectory["obs"][f][seen, 0]
+        diff = max(float(np.abs(expert.trajectory["obs"][f][seen, 0]
                                 - getattr(demos, f)[starts]).max())
                    for f in ("proprio", "objects"))
         if diff > 1e-4:
             raise SystemExit(f"{skill}: the seen episodes start {diff:.3g} away from their "
                              "demonstrations; they are not the training scenes")
+        agent_ctx = o.context(env, eps)  # the instructions' embeddings, for every seed
         for seed in args.seeds:
             adapters, _ = o.adapter(skill, seed)
-            res = o.rollout(env, k, eps, adapters)
+            res = o.rollout(env, k, eps, adapters, agent_ctx)
             ok = np.asarray(res.success)
             row = {"skill": skill, "seed": seed, "seen_episodes": n,
                    "unseen_episodes": len(unseen),
