@@ -267,7 +267,7 @@ def _kb_base_hash(run: Path, name: str) -> str | None:
 def _oracle_mismatch(cfg, skill: str, odir: Path) -> str | None:
     """How the oracle of `skill` in `odir` was trained differently from a stage of the run
     `cfg` (a `train.RunConfig`): its demonstrations' count or its epochs, learning rate, batch
-    size or weight EMA (None: as the run). What the run's stage trains is the oracle of
+    size, weight EMA or scene shift (None: as the run). What the run's stage trains is the oracle of
     `oracle.config_for` of the run, the one its missing-oracle message gives the command of."""
     from sc_jax import oracle as oracle_lib
 
@@ -279,10 +279,10 @@ def _oracle_mismatch(cfg, skill: str, odir: Path) -> str | None:
     oc = oracle_lib.config_for(cfg.data, cfg.train)
     want = {"demonstrations": oracle_lib.train_episodes(oc, skill),
             "epochs": oracle_lib.train_epochs(oc, skill), "lr": oc.lr,
-            "batch_size": oc.batch_size, "ema": oc.ema}
+            "batch_size": oc.batch_size, "ema": oc.ema, "shift": oc.shift}
     got = {"demonstrations": o["data"]["episodes"], "epochs": o["train"]["epochs"],
            "lr": o["train"]["lr"], "batch_size": o["train"]["batch_size"],
-           "ema": o["train"].get("ema", 0.0)}
+           "ema": o["train"].get("ema", 0.0), "shift": o["train"].get("shift", 0.0)}
     bad = [f"{k} {got[k]} (run {want[k]})" for k in want if got[k] != want[k]]
     return ", ".join(bad) if bad else None
 
@@ -293,8 +293,8 @@ def oracle_comparison(runs: list[str], oracle: str) -> str:
     `oracle` is the `--out` directory of `python -m sc_jax.oracle`: one `seed<N>/<skill>/eval.json`
     per trained oracle. For a run of seed N this takes `seed<N>`, checks that its LoRAs were
     trained on the base the run's knowledge base was learned on, with the run's demonstration
-    count, epochs, learning rate, batch size and weight EMA, and compares the mean ASR over
-    the run's stream skills with the oracle's mean over the same skills (issue 6's
+    count, epochs, learning rate, batch size, weight EMA and scene shift, and compares the mean
+    ASR over the run's stream skills with the oracle's mean over the same skills (issue 6's
     "SkillsCrafter ≥ 85% of the per-skill oracle"). The two are measured on different episodes
     (`sc_jax.oracle.episode_key`, `sc_jax.evaluation.episode_key`), each over its own count.
     Raises if a stream skill has no oracle, or it was trained otherwise or on another base.

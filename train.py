@@ -169,7 +169,7 @@ def load_run(run: str | Path) -> tuple[RunConfig, dict]:
 
 # Fields added to the configuration after runs were made, with their defaults: at the default
 # a field stays out of the stream hash, so those runs hash (and `--resume`) as they did.
-LATER_FIELDS = {("data", "action_noise"): 0.0, ("train", "ema"): 0.0}
+LATER_FIELDS = {("data", "action_noise"): 0.0, ("train", "ema"): 0.0, ("train", "shift"): 0.0}
 
 
 def hashed_config(d: dict) -> dict:
@@ -354,6 +354,9 @@ def add_oracle_options(ap) -> None:
     ap.add_argument("--epochs", type=int, default=None,
                     help="the oracle's training epochs (default: the demo preset's, 20 since "
                          "2eaa6f2; the reports made before it: 10)")
+    ap.add_argument("--shift", type=float, default=None,
+                    help="half-range (m) of the random scene shift of each training sample "
+                         "(default: the demo preset's; 0: none)")
 
 
 def check_oracle_options(ap, args) -> None:
@@ -362,11 +365,14 @@ def check_oracle_options(ap, args) -> None:
         ap.error(f"--ema must lie in [0, 1), got {args.ema}")
     if args.epochs is not None and args.epochs < 1:
         ap.error(f"--epochs must be positive, got {args.epochs}")
+    if args.shift is not None and not 0.0 <= args.shift <= 0.2:
+        ap.error(f"--shift must lie in [0, 0.2] m, got {args.shift}")
 
 
 def oracle_overrides(args) -> dict:
     """The `demo_oracle` overrides of `--ema` / `--epochs` that were given (`{}`: none)."""
-    return {k: getattr(args, k) for k in ("ema", "epochs") if getattr(args, k) is not None}
+    return {k: getattr(args, k) for k in ("ema", "epochs", "shift")
+            if getattr(args, k) is not None}
 
 
 def report_summary(summary: dict, rows: list, path: str | None) -> dict:

@@ -51,6 +51,9 @@ class OracleConfig:
     # 0: the last iterate). A stream run's `train.ema` (`config_for`); `reports/ema_oracle.md`.
     ema: float = 0.0
     batch_size: int = 32  # minibatch rows
+    # Half-range (m) of the random scene shift of each training sample (`training.shift_scenes`;
+    # 0: none). A stream run's `train.shift` (`config_for`).
+    shift: float = 0.0
     rank: int = 8  # LoRA rank r (SPEC §2)
     episodes: int = 200  # evaluation episodes per policy
     replan_every: int = 1  # receding horizon (see reports/oracle.md for the measurement)
@@ -69,6 +72,7 @@ def config_for(data, train, **overrides) -> OracleConfig:
     return OracleConfig(**{"demos": data.root, "train_episodes": data.sim_episodes,
                            "real_train_episodes": data.real_episodes, "epochs": train.epochs,
                            "lr": train.lr, "batch_size": train.batch_size, "ema": train.ema,
+                           "shift": train.shift,
                            **overrides})
 
 
@@ -155,7 +159,8 @@ class Oracle:
         self.base_id = knowledge.tree_hash(self.params)[:16]
         self.encoder = text_lib.TextEncoder(cache_path=cfg.text_cache)
         self.opt = training.make_optimizer(cfg)  # Adam at cfg.lr, the EMA of cfg.ema
-        self.loss = training.bc_loss(self.policy, train="adapters")
+        self.loss = training.shifted_loss(training.bc_loss(self.policy, train="adapters"),
+                                          cfg.shift)
         self.epoch = training.make_train_epoch(self.loss, self.opt, cfg.batch_size,
                                                mesh=training.host_mesh())
         self.template = jax.eval_shape(
@@ -191,7 +196,8 @@ class Oracle:
                 "train": {"epochs": train_epochs(c, demos.skill_id), "lr": c.lr,
                           "batch_size": c.batch_size, "rank": c.rank, "seed": seed,
                           # only when set: the oracles cached before the field keep their key
-                          **({"ema": c.ema} if c.ema else {})}}
+                          **({"ema": c.ema} if c.ema else {}),
+                          **({"shift": c.shift} if c.shift else {})}}
 
     def adapter(self, skill: str, seed: int) -> tuple[object, dict]:
         """The skill's trained adapters (cached) and their training record."""

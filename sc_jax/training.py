@@ -59,10 +59,14 @@ class TrainConfig:
     # default and the `paper` preset's). A departure from SPEC that the `demo` preset takes
     # (0.99, `train.presets`): measured in `reports/ema_oracle.md`.
     ema: float = 0.0
+    # Half-range (m) of a random rigid shift of each training sample's scene in the table
+    # plane (`shift_scenes`); 0: none (SPEC §7 has no augmentation; a departure when set).
+    shift: float = 0.0
 
     def __post_init__(self):
         if not 0.0 <= self.ema < 1.0:
             raise ValueError(f"TrainConfig.ema must be in [0, 1), got {self.ema}")
+        check_shift(self.shift, "TrainConfig.shift")
 
 
 @struct.dataclass
@@ -358,10 +362,50 @@ def make_optimizer(train) -> optax.GradientTransformation:
 
 
 def stage_epoch(loss_fn: LossFn, train: TrainConfig):
-    """A continual method's compiled stage epoch: `make_train_epoch` of `loss_fn` with the
-    configured optimiser (`make_optimizer`), batch size and host sharding (`train.shard`)."""
-    return make_train_epoch(loss_fn, make_optimizer(train), train.batch_size,
-                            mesh=host_mesh() if train.shard else None)
+    """A continual method's compiled stage epoch: `make_train_epoch` of `loss_fn` on scenes
+    shifted by `train.shift` (`shifted_loss`) with the configured optimiser
+    (`make_optimizer`), batch size and host sharding (`train.shard`)."""
+    return make_train_epoch(shifted_loss(loss_fn, train.shift), make_optimizer(train),
+                            train.batch_size, mesh=host_mesh() if train.shard else None)
+
+
+# ----- scene-shift augmentation --------------------------------------------------------------
+SHIFT_SALT = 0x5C1F7  # folded into a step's key for the shifts: the loss keeps its own key
+
+
+def check_shift(shift: float, name: str = "shift") -> None:
+    """Refuse a negative or absurd shift half-range (m): the scenes span about ±0.3 m."""
+    if not 0.0 <= shift <= 0.2:
+        raise ValueError(f"{name} must be in [0, 0.2] m, got {shift}")
+
+
+def shift_scenes(obs: dict, key: jax.Array, shift: float) -> dict:
+    """Each observation of a batch (`proprio [B, PROPRIO_DIM]`, `objects [B, S, OBJECT_DIM]`,
+    `mask [B, S]`) with its scene moved rigidly by an independent uniform offset in
+    `[-shift, shift]²` m in the table plane (z unchanged; `tasks.obs.translate`).
+
+    The actions are deltas from the measured pose towards waypoints placed on the objects and
+    the trace is relative to the TCP, so a sample's targets hold for its moved scene: the
+    policy sees each demonstration step at many positions of the table instead of one.
+    """
+    lead = obs["proprio"].shape[:-1]
+    xy = jax.random.uniform(key, lead + (2,), minval=-shift, maxval=shift)
+    return obs_lib.translate(obs, jnp.concatenate([xy, jnp.zeros(lead + (1,))], axis=-1))
+
+
+def shifted_loss(loss_fn: LossFn, shift: float) -> LossFn:
+    """`loss_fn` on `shift_scenes` of each minibatch (the shifts drawn from the step's key
+    folded with `SHIFT_SALT`; `loss_fn` gets the step's key unchanged); `loss_fn` itself when
+    `shift` is 0."""
+    check_shift(shift)
+    if not shift:
+        return loss_fn
+
+    def loss(trainable, frozen, batch: Batch, key):
+        obs = shift_scenes(batch.obs, jax.random.fold_in(key, SHIFT_SALT), shift)
+        return loss_fn(trainable, frozen, batch.replace(obs=obs), key)
+
+    return loss
 
 
 def make_evaluate(loss_fn: LossFn, batch_size: int = 512):

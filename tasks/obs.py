@@ -140,6 +140,21 @@ def trim_slots(obs: dict, n: int) -> dict:
     return {**obs, "objects": obs["objects"][..., :n, :], "mask": obs["mask"][..., :n]}
 
 
+def translate(obs: dict, delta: jax.Array) -> dict:
+    """The observation(s) of the same scene moved rigidly by `delta [..., 3]` metres.
+
+    The TCP position (`proprio[..., :3]`) and every real object's position (`F_POS`, in
+    decimetres) move by `delta`; positions relative to the TCP, yaws, sizes and the rest are
+    unchanged, and padded slots (mask 0) stay 0. An expert whose waypoints are placed on the
+    objects acts the same in the moved scene, so its action labels hold for the moved
+    observation (`sc_jax.training.shift_scenes`).
+    """
+    proprio = obs["proprio"].at[..., :3].add(delta)
+    moved = POS_SCALE * delta[..., None, :] * obs["mask"][..., None]
+    objects = obs["objects"].at[..., F_POS].add(moved)
+    return {**obs, "proprio": proprio, "objects": objects}
+
+
 def spec() -> dict[str, tuple[int, ...]]:
     """Shapes of one unbatched observation."""
     return {

@@ -368,3 +368,88 @@ def test_primitive_experts_succeed(pid):
     assert np.all(res.trajectory["obs"]["mask"][:, 0].sum(-1) == env.num_objects)
     # Pushing a free cube is the least reliable expert (~80%); failed demos are dropped.
     assert res.success.mean() >= 0.6, f"{pid}: expert {res.success.mean():.2f}"
+
+
+def test_translate_is_the_observation_of_the_moved_scene():
+    """`obs.translate` against the features built from moved positions: object positions and
+    the TCP move by δ, every relative position (computed from the moved ones by
+    `object_features`) stays, padded slots stay 0."""
+    rng = np.random.default_rng(3)
+    k = 3
+    pos = rng.uniform(-0.3, 0.3, (k, 3))
+    tcp = rng.uniform(-0.3, 0.3, 3)
+    args = dict(kind=jnp.asarray([0, 4, 7]), color=jnp.asarray(rng.uniform(0, 1, (k, 3))),
+                yaw=jnp.asarray(rng.uniform(-3, 3, k)),
+                size=jnp.asarray(rng.uniform(0, 0.05, (k, 3))),
+                joint=jnp.asarray(rng.uniform(0, 1, k)), latch=jnp.asarray([0.0, 1.0, 0.0]))
+    delta = np.array([0.04, -0.025, 0.0])
+
+    def observation(p, t):
+        objects, mask = obs_lib.pad_objects(obs_lib.object_features(
+            pos=jnp.asarray(p), tcp=jnp.asarray(t), **args))
+        proprio = np.concatenate([t, rng_proprio])
+        return {"proprio": jnp.asarray(proprio, jnp.float32), "objects": objects, "mask": mask}
+
+    rng_proprio = rng.standard_normal(obs_lib.PROPRIO_DIM - 3)
+    moved = obs_lib.translate(observation(pos, tcp), jnp.asarray(delta, jnp.float32))
+    want = observation(pos + delta, tcp + delta)
+    for name in ("proprio", "objects", "mask"):
+        np.testing.assert_allclose(np.asarray(moved[name]), np.asarray(want[name]), atol=2e-6)
+    assert not np.asarray(moved["objects"])[k:].any()  # padding untouched
+    # The relative positions are the same numbers as before the move.
+    np.testing.assert_array_equal(np.asarray(moved["objects"])[:, obs_lib.F_REL],
+                                  np.asarray(observation(pos, tcp)["objects"])[:, obs_lib.F_REL])
+
+
+def test_shift_scenes_draws_one_planar_offset_per_sample_within_range():
+    """`shift_scenes`: per-sample offsets uniform in [−s, s]² (z 0), the same offset for the TCP
+    and every real object of a sample, read back from the moved arrays; reproducible for a key;
+    `shifted_loss` hands the loss the moved batch and the step's own key, and is the loss
+    itself at 0."""
+    b, s = 64, 0.05
+    rng = np.random.default_rng(0)
+    mask = np.zeros((b, obs_lib.MAX_OBJECTS), np.float32)
+    mask[:, :3] = 1
+    obs = {"proprio": jnp.asarray(rng.standard_normal((b, obs_lib.PROPRIO_DIM)), jnp.float32),
+           "objects": jnp.asarray(rng.standard_normal((b, obs_lib.MAX_OBJECTS,
+                                                       obs_lib.OBJECT_DIM)) * mask[..., None],
+                                  jnp.float32),
+           "mask": jnp.asarray(mask)}
+    key = jax.random.key(7)
+    out = T.shift_scenes(obs, key, s)
+    d_tcp = np.asarray(out["proprio"] - obs["proprio"])[:, :3]
+    d_obj = np.asarray(out["objects"] - obs["objects"])[:, :, obs_lib.F_POS] / obs_lib.POS_SCALE
+    assert np.abs(d_tcp[:, :2]).max() <= s and np.abs(d_tcp[:, :2]).max() > 0.8 * s
+    np.testing.assert_array_equal(d_tcp[:, 2], 0.0)
+    np.testing.assert_allclose(d_obj[:, :3], np.broadcast_to(d_tcp[:, None], (b, 3, 3)), atol=1e-5)
+    np.testing.assert_array_equal(d_obj[:, 3:], 0.0)
+    assert len(np.unique(np.round(d_tcp[:, 0], 6))) == b  # independent per sample
+    np.testing.assert_array_equal(np.asarray(T.shift_scenes(obs, key, s)["proprio"]),
+                                  np.asarray(out["proprio"]))
+    # The rest of the proprioception and the other object features are untouched.
+    np.testing.assert_array_equal(np.asarray(out["proprio"])[:, 3:],
+                                  np.asarray(obs["proprio"])[:, 3:])
+    keep = np.ones(obs_lib.OBJECT_DIM, bool)
+    keep[obs_lib.F_POS] = False
+    np.testing.assert_array_equal(np.asarray(out["objects"])[..., keep],
+                                  np.asarray(obs["objects"])[..., keep])
+
+    seen = {}
+
+    def loss_fn(trainable, frozen, batch, k):
+        seen["obs"], seen["key"] = batch.obs, k
+        return jnp.zeros(()), {}
+
+    batch = T.Batch(obs=obs, instruction=jnp.zeros((b, 4)), instruction_id=jnp.zeros(b, jnp.int32),
+                    actions=jnp.zeros((b, 4, 5)), valid=jnp.ones((b, 4)),
+                    trace=jnp.zeros((b, 4, 3)), trace_valid=jnp.ones((b, 4)), weight=jnp.ones(b))
+    T.shifted_loss(loss_fn, s)(None, None, batch, key)
+    want = T.shift_scenes(obs, jax.random.fold_in(key, T.SHIFT_SALT), s)
+    np.testing.assert_array_equal(np.asarray(seen["obs"]["proprio"]), np.asarray(want["proprio"]))
+    assert jnp.array_equal(jax.random.key_data(seen["key"]), jax.random.key_data(key))
+    assert T.shifted_loss(loss_fn, 0.0) is loss_fn
+    for bad in (-0.01, 0.5):
+        with pytest.raises(ValueError, match="shift"):
+            T.shifted_loss(loss_fn, bad)
+        with pytest.raises(ValueError, match="TrainConfig.shift"):
+            T.TrainConfig(shift=bad)
