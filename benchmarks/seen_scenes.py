@@ -113,7 +113,7 @@ def main() -> None:
     mean = {k: round(float(np.mean([r[k] for r in rows])), 1) for k in ("seen", "unseen")}
     summary = {"skills": args.skills, "seeds": args.seeds, "mean": mean,
                "oracle": {"ema": o.cfg.ema, "epochs": o.cfg.epochs, "lr": o.cfg.lr,
-                          "out": args.out}}
+                          "shift": o.cfg.shift, "out": args.out}}
     train.report_summary(summary, rows, args.out_json)
 
 

@@ -74,16 +74,21 @@ def test_oracle_benchmarks_take_the_presets_ema_and_epochs_unless_told(capsys):
     parser, before any work."""
     ap = train_mod.oracle_benchmark_parser("doc", ["S3"])
     args = train_mod.parse_oracle_benchmark(ap, [])
-    assert args.ema is None and args.epochs is None and train_mod.oracle_overrides(args) == {}
+    assert args.ema is None and args.epochs is None and args.shift is None
+    assert train_mod.oracle_overrides(args) == {}
     preset = train_mod.presets()["demo"][1]
     cfg = oracle.config_for(preset.data, preset.train, **train_mod.oracle_overrides(args))
     assert (cfg.ema, cfg.epochs) == (preset.train.ema, preset.train.epochs) == (0.99, 20)
-    args = train_mod.parse_oracle_benchmark(ap, ["--ema", "0", "--epochs", "10"])
+    assert cfg.shift == preset.train.shift == 0.0
+    args = train_mod.parse_oracle_benchmark(ap, ["--ema", "0", "--epochs", "10",
+                                                 "--shift", "0.03"])
     cfg = oracle.config_for(preset.data, preset.train, **train_mod.oracle_overrides(args))
-    assert (cfg.ema, cfg.epochs, cfg.lr) == (0.0, 10, preset.train.lr)
+    assert (cfg.ema, cfg.epochs, cfg.shift, cfg.lr) == (0.0, 10, 0.03, preset.train.lr)
     for option, bad, says in (("--ema", "1", "--ema must lie in [0, 1), got 1.0"),
                               ("--ema", "-0.1", "--ema must lie in [0, 1), got -0.1"),
-                              ("--epochs", "0", "--epochs must be positive, got 0")):
+                              ("--epochs", "0", "--epochs must be positive, got 0"),
+                              ("--shift", "-0.01", "--shift must lie in [0, 0.2] m, got -0.01"),
+                              ("--shift", "0.5", "--shift must lie in [0, 0.2] m, got 0.5")):
         with pytest.raises(SystemExit) as exit_:
             train_mod.parse_oracle_benchmark(ap, [option, bad])
         assert exit_.value.code == 2
