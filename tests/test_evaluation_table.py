@@ -127,7 +127,8 @@ def _fake_run(root, name, seed, asr, base_hash="ab" * 32, ema=0.0):
     return str(run)
 
 
-def _fake_oracle(root, seed, success, base="ab" * 8, epochs=10, ema=None, episodes=None):
+def _fake_oracle(root, seed, success, base="ab" * 8, epochs=10, ema=None, episodes=None,
+                 shift=None):
     """Oracle caches as `sc_jax.oracle` leaves them; `episodes`: each skill's demonstrations
     (default: the fake run's, 100 per Franka and 50 per UR5 skill)."""
     import json
@@ -137,8 +138,9 @@ def _fake_oracle(root, seed, success, base="ab" * 8, epochs=10, ema=None, episod
         (d / "adapter").mkdir(parents=True)
         (d / "eval.json").write_text(json.dumps({"config": {"base": base},
                                                  "oracle": {"success": p, "n": 200}}))
-        # As `Oracle.adapter_config` writes it: "ema" only when set.
-        train = {"epochs": epochs, "lr": 1e-3, "batch_size": 32, **({"ema": ema} if ema else {})}
+        # As `Oracle.adapter_config` writes it: "ema" and "shift" only when set.
+        train = {"epochs": epochs, "lr": 1e-3, "batch_size": 32, **({"ema": ema} if ema else {}),
+                 **({"shift": shift} if shift else {})}
         (d / "adapter" / "config.json").write_text(json.dumps(
             {"config": {"data": {"episodes": episodes or (50 if s in ("S13", "S14") else 100)},
                         "train": train}}))
@@ -196,6 +198,9 @@ def test_compare_against_the_oracle_of_each_runs_seed(tmp_path, capsys):
     _fake_oracle(tmp_path / "ema", 0, {"S1": 0.4, "S2": 0.2}, ema=0.99)
     with pytest.raises(ValueError, match=r"not trained as .*: ema 0.99 \(run 0.0\)"):
         evaluate.oracle_comparison([a], str(tmp_path / "ema"))
+    _fake_oracle(tmp_path / "shift", 0, {"S1": 0.4, "S2": 0.2}, shift=0.03)
+    with pytest.raises(ValueError, match=r"not trained as .*: shift 0.03 \(run 0.0\)"):
+        evaluate.oracle_comparison([a], str(tmp_path / "shift"))
     # The demonstrations are counted by embodiment: a UR5 skill's oracle trains on the run's
     # 50, a Franka skill's on its 100.
     c = _fake_run(tmp_path, "c", 0, {"S1": 0.5, "S13": 0.1})
