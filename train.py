@@ -43,7 +43,7 @@ from sc_jax.methods.skillscrafter import SkillsCrafterConfig
 from sc_jax.policy import PRESETS as POLICY_PRESETS
 from sc_jax.pretrain import PRESETS as PRETRAIN_PRESETS
 from sc_jax.pretrain import PretrainConfig
-from sc_jax.training import TrainConfig
+from sc_jax.training import MAX_SHIFT, TrainConfig
 
 STREAM = tuple(f"S{i}" for i in range(1, 17))
 
@@ -344,10 +344,10 @@ def oracle_benchmark_parser(doc: str, skills: list[str]):
 
 
 def add_oracle_options(ap) -> None:
-    """`--ema D` and `--epochs N` of the benchmarks on `demo_oracle`: the oracle's weight EMA
-    (`OracleConfig.ema`) and epochs; unset, the `demo` preset's. The analysis reports made
-    before 1e51fdf trained the last iterate (`--ema 0`) for 10 epochs, those made before 2eaa6f2
-    10 epochs (`--epochs 10`): with these their commands reproduce."""
+    """`--ema D`, `--epochs N` and `--shift S` of the benchmarks on `demo_oracle`: the oracle's
+    weight EMA (`OracleConfig.ema`), epochs and scene shift; unset, the `demo` preset's. The
+    analysis reports made before 1e51fdf trained the last iterate (`--ema 0`) for 10 epochs,
+    those made before 2eaa6f2 10 epochs (`--epochs 10`): with these their commands reproduce."""
     ap.add_argument("--ema", type=float, default=None,
                     help="EMA decay of the oracle's LoRA weights (default: the demo preset's; "
                          "0: the last iterate, as the reports made before 1e51fdf)")
@@ -360,17 +360,19 @@ def add_oracle_options(ap) -> None:
 
 
 def check_oracle_options(ap, args) -> None:
-    """Refuse (through `ap.error`, before any work) an `--ema` outside [0, 1) or `--epochs` < 1."""
+    """Refuse (through `ap.error`, before any work) an `--ema` outside [0, 1), `--epochs` < 1 or
+    a `--shift` outside [0, `training.MAX_SHIFT`]."""
     if args.ema is not None and not 0.0 <= args.ema < 1.0:
         ap.error(f"--ema must lie in [0, 1), got {args.ema}")
     if args.epochs is not None and args.epochs < 1:
         ap.error(f"--epochs must be positive, got {args.epochs}")
-    if args.shift is not None and not 0.0 <= args.shift <= 0.2:
-        ap.error(f"--shift must lie in [0, 0.2] m, got {args.shift}")
+    if args.shift is not None and not 0.0 <= args.shift <= MAX_SHIFT:
+        ap.error(f"--shift must lie in [0, {MAX_SHIFT:g}] m, got {args.shift}")
 
 
 def oracle_overrides(args) -> dict:
-    """The `demo_oracle` overrides of `--ema` / `--epochs` that were given (`{}`: none)."""
+    """The `demo_oracle` overrides of `--ema` / `--epochs` / `--shift` that were given (`{}`:
+    none)."""
     return {k: getattr(args, k) for k in ("ema", "epochs", "shift")
             if getattr(args, k) is not None}
 

@@ -371,12 +371,13 @@ def stage_epoch(loss_fn: LossFn, train: TrainConfig):
 
 # ----- scene-shift augmentation --------------------------------------------------------------
 SHIFT_SALT = 0x5C1F7  # folded into a step's key for the shifts: the loss keeps its own key
+MAX_SHIFT = 0.2  # m: the largest shift half-range accepted (the scenes span about ±0.3 m)
 
 
 def check_shift(shift: float, name: str = "shift") -> None:
-    """Refuse a negative or absurd shift half-range (m): the scenes span about ±0.3 m."""
-    if not 0.0 <= shift <= 0.2:
-        raise ValueError(f"{name} must be in [0, 0.2] m, got {shift}")
+    """Refuse a negative or absurd shift half-range (m; above `MAX_SHIFT`)."""
+    if not 0.0 <= shift <= MAX_SHIFT:
+        raise ValueError(f"{name} must be in [0, {MAX_SHIFT:g}] m, got {shift}")
 
 
 def shift_scenes(obs: dict, key: jax.Array, shift: float) -> dict:

@@ -383,14 +383,14 @@ def test_translate_is_the_observation_of_the_moved_scene():
                 size=jnp.asarray(rng.uniform(0, 0.05, (k, 3))),
                 joint=jnp.asarray(rng.uniform(0, 1, k)), latch=jnp.asarray([0.0, 1.0, 0.0]))
     delta = np.array([0.04, -0.025, 0.0])
+    rest = rng.standard_normal(obs_lib.PROPRIO_DIM - 3)  # the proprioception after the TCP
 
     def observation(p, t):
         objects, mask = obs_lib.pad_objects(obs_lib.object_features(
             pos=jnp.asarray(p), tcp=jnp.asarray(t), **args))
-        proprio = np.concatenate([t, rng_proprio])
+        proprio = np.concatenate([t, rest])
         return {"proprio": jnp.asarray(proprio, jnp.float32), "objects": objects, "mask": mask}
 
-    rng_proprio = rng.standard_normal(obs_lib.PROPRIO_DIM - 3)
     moved = obs_lib.translate(observation(pos, tcp), jnp.asarray(delta, jnp.float32))
     want = observation(pos + delta, tcp + delta)
     for name in ("proprio", "objects", "mask"):
