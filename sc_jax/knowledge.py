@@ -55,6 +55,8 @@ class SkillEntry:
     adapters: pytree of `lora.LoRA` (A: [r, in], B: [out, r]) mirroring the policy layers.
     gates: gate-network pytree H_t (e.g. `{"w": [L, d, 2], "b": [L, 2]}`), may be empty.
     subspace: `V_k: [d, r_s]` of the skill's instruction embeddings (Eq. 7–8).
+    state: a method's own per-skill arrays, or None (e.g. EWC-LoRA's running Fisher diagonal
+      after this skill, `methods.ewc`): saved beside the adapters, loaded given a template.
     """
 
     skill_id: str
@@ -65,6 +67,7 @@ class SkillEntry:
     subspace: np.ndarray
     instructions: list[str]
     meta: dict = field(default_factory=dict)
+    state: Any = None
 
 
 def flatten(tree: Any, prefix: str) -> dict[str, np.ndarray]:
@@ -188,6 +191,8 @@ class KnowledgeBase:
                 fname = f"skill_{i:02d}.safetensors"
                 arrays = {**flatten(e.adapters, "adapters"), **flatten(e.gates, "gates"),
                           "subspace": np.asarray(e.subspace, np.float32)}
+                if e.state is not None:
+                    arrays.update(flatten(e.state, "state"))
                 save_file(arrays, str(tmp / fname))
                 sums[fname] = _sha256(tmp / fname)
                 skills.append({"skill_id": e.skill_id, "name": e.name,
@@ -211,7 +216,8 @@ class KnowledgeBase:
 
     @classmethod
     def load(cls, root: str | Path, adapter_template: Any, gate_template: Any,
-             base_hash: str | None = None, version: str | None = None) -> KnowledgeBase:
+             base_hash: str | None = None, version: str | None = None,
+             state_template: Any = None) -> KnowledgeBase:
         """Load the newest (or a named) version.
 
         Args:
@@ -219,6 +225,9 @@ class KnowledgeBase:
             giving the structure and shapes to restore.
           base_hash: if given, the hash of the frozen base the caller will use; a knowledge
             base learned on another base fails with `KnowledgeError`.
+          state_template: the structure of the entries' `state` (None: every entry's state is
+            None, whatever was stored); an entry saved without one fails with
+            `KnowledgeError`.
         """
         d, manifest = read_manifest(root, version)
         if manifest.get("format") != FORMAT or manifest.get("version") != FORMAT_VERSION:
@@ -234,12 +243,17 @@ class KnowledgeBase:
             if not path.exists() or manifest["sha256"].get(s["file"]) != _sha256(path):
                 raise KnowledgeError(f"{path}: missing or checksum mismatch (corrupt)")
             flat = load_file(str(path))
+            if state_template is not None and not any(k.startswith("state/") for k in flat):
+                raise KnowledgeError(f"{path}: no method state stored (a knowledge base of "
+                                     "another method?)")
             kb.entries.append(SkillEntry(
                 skill_id=s["skill_id"], name=s["name"], embodiment=s["embodiment"],
                 adapters=unflatten(adapter_template, flat, "adapters"),
                 gates=unflatten(gate_template, flat, "gates"),
                 subspace=flat["subspace"], instructions=list(s["instructions"]),
-                meta=s.get("meta", {})))
+                meta=s.get("meta", {}),
+                state=None if state_template is None
+                else unflatten(state_template, flat, "state")))
         return kb
 
 

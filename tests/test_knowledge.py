@@ -50,6 +50,28 @@ def test_round_trip_restores_everything(tmp_path, kb):
     assert isinstance(back.entries[0].adapters["layer_0"]["q"], L.LoRA)
 
 
+def test_method_state_round_trips_and_its_absence_fails_clearly(tmp_path, kb):
+    """An entry's optional `state` (a method's own arrays, e.g. EWC's Fisher) is saved beside
+    its adapters and restored given a template; without a template it loads as None; asking
+    for it from a knowledge base saved without one is a clear `KnowledgeError`."""
+    kb.save(tmp_path / "plain")
+    rng = np.random.default_rng(5)
+    for e in kb.entries:
+        e.state = jax.tree.map(lambda x: jnp.asarray(rng.random(x.shape), jnp.float32),
+                               e.adapters)
+    kb.save(tmp_path / "with")
+    template = kb.entries[0].adapters
+    back = K.KnowledgeBase.load(tmp_path / "with", *_templates(kb), state_template=template)
+    for a, b in zip(kb.entries, back.entries, strict=True):
+        for x, y in zip(jax.tree.leaves(a.state), jax.tree.leaves(b.state), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert isinstance(back.entries[1].state["layer_0"]["q"], L.LoRA)
+    assert all(e.state is None for e in K.KnowledgeBase.load(tmp_path / "with",
+                                                             *_templates(kb)).entries)
+    with pytest.raises(K.KnowledgeError, match="no method state"):
+        K.KnowledgeBase.load(tmp_path / "plain", *_templates(kb), state_template=template)
+
+
 def test_each_save_is_a_new_version_and_latest_moves(tmp_path, kb):
     kb.save(tmp_path)
     kb.add(_entry(3, np.random.default_rng(1)))

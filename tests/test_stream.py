@@ -807,3 +807,113 @@ def test_olora_trains_fresh_orthogonal_adapters_and_routes_top_1(two_stage_data,
     gates = olora.agent_params()["gates"]
     np.testing.assert_array_equal(np.asarray(gates.b[1]),
                                   np.asarray(base.constant_gates(pc).b))
+
+
+def test_ewc_penalty_and_fisher_match_numpy(two_stage_data):
+    """EWC-LoRA's two numeric parts (SPEC §8) against independent computations: the penalty
+    Σ F (θ − θ*)² in NumPy over the flattened trees; the Fisher diagonal (vmapped per-sample
+    gradients in blocks) against a Python loop of `jax.grad` on one-row batches, averaged in
+    NumPy, with the padding past `count` (here mid-block) adding nothing."""
+    from sc_jax.methods.ewc import ewc_penalty, fisher_diagonal
+
+    cfg, params, data = two_stage_data
+    pc = cfg.pretrain.policy
+    rng = np.random.default_rng(3)
+    like = policy_lib.init_adapters(jax.random.key(4), pc)
+    theta, anchor, fisher = (jax.tree.map(lambda x: jnp.asarray(
+        rng.normal(size=x.shape).astype(np.float32)), like) for _ in range(3))
+    fisher = jax.tree.map(jnp.abs, fisher)
+    want = sum(float(np.sum(np.asarray(f, np.float64) * (np.asarray(t, np.float64)
+                                                         - np.asarray(a, np.float64)) ** 2))
+               for t, a, f in zip(*(jax.tree.leaves(x) for x in (theta, anchor, fisher)),
+                                  strict=True))
+    np.testing.assert_allclose(float(ewc_penalty(theta, anchor, fisher)), want, rtol=1e-5)
+    assert float(ewc_penalty(theta, theta, fisher)) == 0.0
+
+    # Adapters with a non-zero B, so that every entry has a gradient.
+    adapters = jax.tree.map(lambda x: x + 0.05 * jnp.asarray(
+        rng.normal(size=x.shape).astype(np.float32)), like)
+    n = 21
+    s = data["S1"].samples
+    small = s.replace(count=jnp.asarray(n, jnp.int32),
+                      weight=jnp.where(jnp.arange(s.capacity) < n, s.weight, 0.0))
+    got = fisher_diagonal(training.bc_loss(pc), block=8)(adapters, params, small,
+                                                          jax.random.key(0))
+    loss = training.bc_loss(pc)
+    grad_one = jax.grad(lambda a, b: loss(a, params, b, jax.random.key(0))[0])
+    total = [np.zeros(x.shape, np.float64) for x in jax.tree.leaves(adapters)]
+    for i in range(n):
+        g = grad_one(adapters, training.gather(s, jnp.asarray([i])))
+        for acc, leaf in zip(total, jax.tree.leaves(g), strict=True):
+            acc += np.asarray(leaf, np.float64) ** 2
+    for acc, leaf in zip(total, jax.tree.leaves(got), strict=True):
+        np.testing.assert_allclose(np.asarray(leaf), acc / n, rtol=2e-4, atol=1e-12)
+    assert all(float(np.asarray(x).max()) > 0 for x in jax.tree.leaves(got))
+
+
+def test_ewc_is_seqft_pulled_to_its_last_adapter(two_stage_data, encoder, tmp_path):
+    """EWC-LoRA: its first stage is Seq-FT's; each snapshot keeps the running Fisher, F_1 the
+    first skill's at its adapter and F_2 = F(skill 2 at θ_2) + γ F_1; the second stage's loss
+    is the NLL plus (λ/2) Σ F_1 (θ − θ_1)²; with a large λ it ends nearer θ_1 (in that
+    Fisher-weighted distance) than Seq-FT under the same key, with λ = 0 where Seq-FT does;
+    the knowledge base, Fisher included, saves and loads."""
+    from sc_jax.methods import EWC, EWCConfig, SeqFT
+    from sc_jax.methods.ewc import ewc_loss, ewc_penalty, fisher_diagonal
+
+    cfg, params, data = two_stage_data
+    pc = cfg.pretrain.policy
+    tc = dataclasses.replace(cfg.train, lr=1e-3)
+    fisher_of = fisher_diagonal(training.bc_loss(pc))
+    strong, free = (EWC(pc, params, tc, encoder, progress=False, ewc=EWCConfig(lam=lam))
+                    for lam in (1e4, 0.0))
+    seqft = SeqFT(pc, params, tc, encoder, progress=False)
+    for m in (strong, free, seqft):
+        m.learn(0, data["S13"], jax.random.key(7))
+    for a, b in zip(jax.tree.leaves(strong.adapters), jax.tree.leaves(seqft.adapters),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    theta_1, f_1 = strong.adapters, strong.fisher
+    for a, b in zip(jax.tree.leaves(f_1), jax.tree.leaves(
+            fisher_of(theta_1, params, data["S13"].samples, jax.random.key(0))), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
+
+    batch = training.gather(data["S1"].samples, jnp.arange(32))
+    key = jax.random.key(8)
+    frozen = {"base": params, "anchor": theta_1, "fisher": f_1}
+    moved = jax.tree.map(lambda x: x + 0.01, theta_1)
+    loss, m = ewc_loss(pc, 3.0)(moved, frozen, batch, key)
+    nll, _ = training.bc_loss(pc)(moved, params, batch, key)
+    np.testing.assert_allclose(float(m["ewc"]), float(ewc_penalty(moved, theta_1, f_1)),
+                               rtol=1e-6)
+    np.testing.assert_allclose(float(loss), float(nll) + 1.5 * float(m["ewc"]), rtol=1e-5)
+
+    for m in (strong, free, seqft):
+        m.learn(1, data["S1"], jax.random.key(9))
+    for a, b in zip(jax.tree.leaves(free.adapters), jax.tree.leaves(seqft.adapters),
+                    strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+
+    def drift(m) -> float:
+        return float(ewc_penalty(m.adapters, theta_1, f_1))
+
+    assert drift(strong) < 0.5 * drift(seqft)
+    f_2 = fisher_of(strong.adapters, params, data["S1"].samples, jax.random.key(0))
+    for got, new, old in zip(*(jax.tree.leaves(x) for x in (strong.fisher, f_2, f_1)),
+                             strict=True):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(new) + 0.9 * np.asarray(old),
+                                   rtol=1e-5, atol=1e-12)
+    assert strong.kb.entries[1].meta["fisher"]["sum"] > 0
+
+    strong.save(tmp_path / "kb")
+    back = train_mod.make_method(
+        "ewc", dataclasses.replace(cfg, train=tc, ewc=EWCConfig(lam=1e4)), params, pc, encoder)
+    back.load(tmp_path / "kb")
+    assert back.describe()["lambda"] == 1e4 and len(back.kb) == 2
+    for x, y in ((back.adapters, strong.adapters), (back.fisher, strong.fisher),
+                 (back.kb.entries[0].state, f_1)):
+        for a, b in zip(jax.tree.leaves(x), jax.tree.leaves(y), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="lam"):
+        EWCConfig(lam=-1.0)
+    with pytest.raises(ValueError, match="gamma"):
+        EWCConfig(gamma=1.5)
