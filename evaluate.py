@@ -278,12 +278,13 @@ def _oracle_mismatch(cfg, skill: str, odir: Path) -> str | None:
         return f"{path} is unreadable"
     oc = oracle_lib.config_for(cfg.data, cfg.train)
     want = {"demonstrations": oracle_lib.train_episodes(oc, skill),
-            "epochs": oracle_lib.train_epochs(oc, skill), "lr": oc.lr,
-            "batch_size": oc.batch_size, "ema": oc.ema, "shift": oc.shift}
-    got = {"demonstrations": o["data"]["episodes"], "epochs": o["train"]["epochs"],
-           "lr": o["train"]["lr"], "batch_size": o["train"]["batch_size"],
-           "ema": o["train"].get("ema", 0.0), "shift": o["train"].get("shift", 0.0)}
-    bad = [f"{k} {got[k]} (run {want[k]})" for k in want if got[k] != want[k]]
+            **oracle_lib.read_train_key(oracle_lib.train_key(oc, skill, seed=0))}
+    try:
+        got = {"demonstrations": o["data"]["episodes"], **oracle_lib.read_train_key(o["train"])}
+    except (KeyError, TypeError):
+        return f"{path} has no training record"
+    checked = ("demonstrations", "epochs", "lr", "batch_size", "ema", "shift")
+    bad = [f"{k} {got.get(k)} (run {want[k]})" for k in checked if got.get(k) != want[k]]
     return ", ".join(bad) if bad else None
 
 

@@ -76,6 +76,26 @@ def config_for(data, train, **overrides) -> OracleConfig:
                            **overrides})
 
 
+# Fields of the cached LoRAs' training record written only when set: the oracles cached before
+# the field existed keep their key. `read_train_key` fills them back in at their defaults.
+OPTIONAL_TRAIN = {"ema": 0.0, "shift": 0.0}
+
+
+def train_key(cfg: OracleConfig, skill: str, seed: int) -> dict:
+    """The training part of the cache key of `skill`'s LoRA for `seed` (its `config.json`'s
+    `"train"`): epochs, lr, batch size, rank, seed, and the `OPTIONAL_TRAIN` fields when set."""
+    key = {"epochs": train_epochs(cfg, skill), "lr": cfg.lr, "batch_size": cfg.batch_size,
+           "rank": cfg.rank, "seed": seed}
+    key.update({k: getattr(cfg, k) for k, default in OPTIONAL_TRAIN.items()
+                if getattr(cfg, k) != default})
+    return key
+
+
+def read_train_key(stored: dict) -> dict:
+    """A stored `train_key` with every `OPTIONAL_TRAIN` field (absent: its default)."""
+    return {**OPTIONAL_TRAIN, **stored}
+
+
 def command(cfg: OracleConfig) -> str:
     """The `python -m sc_jax.oracle` command line that trains `cfg`: its fields that differ
     from `OracleConfig`'s defaults, as the tyro options of `main`."""
@@ -193,11 +213,7 @@ class Oracle:
         return {"base": self.base_id, "policy": dataclasses.asdict(self.policy),
                 "data": {"skill": demos.skill_id, "sha256": demos.meta["sha256"],
                          "episodes": n},
-                "train": {"epochs": train_epochs(c, demos.skill_id), "lr": c.lr,
-                          "batch_size": c.batch_size, "rank": c.rank, "seed": seed,
-                          # only when set: the oracles cached before the field keep their key
-                          **({"ema": c.ema} if c.ema else {}),
-                          **({"shift": c.shift} if c.shift else {})}}
+                "train": train_key(c, demos.skill_id, seed)}
 
     def adapter(self, skill: str, seed: int) -> tuple[object, dict]:
         """The skill's trained adapters (cached) and their training record."""

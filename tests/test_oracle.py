@@ -106,6 +106,19 @@ def test_config_for_takes_the_run_data_size_and_optimisation():
     assert oracle.config_for(data, dataclasses.replace(opt, ema=0.99)).ema == 0.99
 
 
+def test_train_key_writes_the_optional_fields_only_when_set():
+    """The cached LoRAs' training record: "ema" and "shift" only when set (the oracles cached
+    before those fields keep their key), read back at their defaults when absent."""
+    cfg = oracle.OracleConfig(epochs=7, real_epochs=3, lr=2e-3, batch_size=16)
+    assert oracle.train_key(cfg, "S2", 4) == {"epochs": 7, "lr": 2e-3, "batch_size": 16,
+                                              "rank": 8, "seed": 4}
+    assert oracle.train_key(cfg, "S14", 0)["epochs"] == 3
+    key = oracle.train_key(dataclasses.replace(cfg, ema=0.99, shift=0.03), "S2", 4)
+    assert (key["ema"], key["shift"]) == (0.99, 0.03)
+    assert oracle.read_train_key({"epochs": 7}) == {"epochs": 7, "ema": 0.0, "shift": 0.0}
+    assert oracle.read_train_key(key) == key
+
+
 def test_oracle_trains_evaluates_on_its_episodes_and_caches(tmp_path, monkeypatch, tiny_base):
     """End to end on a tiny random base: train S13's LoRA, evaluate expert / base / oracle, and
     check the rows against rollouts made here from the library's parts (the episodes of
