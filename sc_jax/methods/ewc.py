@@ -25,6 +25,7 @@ benchmark (`reports/ewc_lambda.md`); `--ewc.lam` sets it.
 from __future__ import annotations
 
 import functools
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -95,12 +96,15 @@ def fisher_diagonal(loss_fn: training.LossFn, block: int = FISHER_BLOCK):
         steps = -(-data.capacity // block)
         rows = jnp.arange(steps * block).reshape(steps, block)
 
-        def body(total, r):
+        def add_block(total, r):
             batch = training.gather(data, jnp.minimum(r, data.capacity - 1))
             w = batch.weight * (r < data.count)
             grads = per_sample(trainable, batch)
             return jax.tree.map(lambda t, g: t + jnp.tensordot(w, jnp.square(g), axes=1),
-                                total, grads), None
+                                total, grads)
+
+        def body(total, r):  # blocks wholly past the real samples are skipped
+            return jax.lax.cond(r[0] < data.count, add_block, lambda t, _: t, total, r), None
 
         total, _ = jax.lax.scan(body, jax.tree.map(jnp.zeros_like, trainable), rows)
         n = jnp.maximum(data.count.astype(jnp.float32), 1.0)
@@ -141,6 +145,7 @@ class EWC(SeqFT):
         previous = self.fisher
         meta = super().learn(stage, data, key)
         entry = self.kb.entries[-1]
+        t0 = time.perf_counter()
         new = _fisher_fn(self.pc)(entry.adapters, self.base, data.samples, key)
         if previous is not None:
             new = jax.tree.map(lambda f, p: f + self.ewc_cfg.gamma * p, new, previous)
@@ -149,7 +154,8 @@ class EWC(SeqFT):
         if not all(np.isfinite(x).all() for x in leaves):
             raise FloatingPointError(f"{data.skill_id}: the EWC Fisher is not finite")
         meta["fisher"] = {"sum": float(sum(x.sum() for x in leaves)),
-                          "max": float(max(x.max() for x in leaves))}
+                          "max": float(max(x.max() for x in leaves)),
+                          "seconds": time.perf_counter() - t0}
         return meta
 
     def load(self, directory: str | Path) -> None:
