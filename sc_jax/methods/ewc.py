@@ -45,9 +45,18 @@ FISHER_BLOCK = 64  # samples per vmapped block of per-sample gradients
 
 @dataclass(frozen=True)
 class EWCConfig:
-    """EWC-LoRA's two constants: the penalty weight λ and the Fisher decay γ (SPEC §8)."""
+    """EWC-LoRA's two constants: the penalty weight λ and the Fisher decay γ (SPEC §8).
 
-    lam: float = 1000.0
+    λ = 1 (SPEC leaves it open) is the Laplace scale: with the NLL a per-sample mean and the
+    skills' data sizes alike, (1/2) Σ F (θ − θ*)² is the quadratic estimate of how much the
+    earlier skills' mean NLL rises. Measured on the `demo` stream, seed 0, λ = 1 / 10 / 100 /
+    1000 (`reports/ewc_lambda.md`): mean ASR S1–S16 0.5 / 0.4 / 0.0 / 0.0%, none keeps an
+    earlier skill; the larger λ only stop the new ones being learned (mean SR_gt 26.3 / 15.1 /
+    7.3 / 5.4%; Seq-FT 30.0%). The estimate is far off here: after S2 at λ = 1 it predicts
+    S1's NLL to rise by 0.03 nats, and it rose by 4.9.
+    """
+
+    lam: float = 1.0
     gamma: float = 0.9
 
     def __post_init__(self):
