@@ -187,8 +187,8 @@ def hashed_config(d: dict) -> dict:
     for (section, name), default in LATER_FIELDS.items():
         if d.get(section, {}).get(name, default) == default:
             d.get(section, {}).pop(name, None)
-    for section in ("ewc",):  # a section added later: out of the hash when all its fields are
-        if not d.get(section, True):
+    for section in ("ewc",):  # sections added later: out of the hash when every field of
+        if not d.get(section, True):  # theirs is at its default (popped above)
             d.pop(section)
     return d
 
