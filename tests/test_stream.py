@@ -359,8 +359,12 @@ def test_a_methods_stage_keys_do_not_depend_on_the_other_methods_run():
             sub = dataclasses.replace(cfg, methods=only)
             assert data(train_mod.stage_key(sub, "seqft", 5)) == \
                 data(train_mod.stage_key(cfg, "seqft", 5))
-    with pytest.raises(ValueError, match="unknown method 'ewc'"):
-        train_mod.stage_key(demo, "ewc", 0)
+    # A method added later takes the next place: the earlier methods' keys do not move.
+    assert train_mod.METHODS[:2] == ("skillscrafter", "seqft")
+    assert data(train_mod.stage_key(demo, "ewc", 2)) == data(jax.random.fold_in(
+        jax.random.fold_in(jax.random.key(0), train_mod.METHODS.index("ewc")), 2))
+    with pytest.raises(ValueError, match="unknown method 'no-such-method'"):
+        train_mod.stage_key(demo, "no-such-method", 0)
 
 
 def test_resuming_another_configuration_says_what_differs(tmp_path, capsys):
