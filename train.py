@@ -185,10 +185,11 @@ def hashed_config(d: dict) -> dict:
     d["pretrain"].pop("overwrite", None)
     d["pretrain"].pop("progress", None)
     for (section, name), default in LATER_FIELDS.items():
-        if d.get(section, {}).get(name, default) == default:
-            d.get(section, {}).pop(name, None)
-    for section in ("ewc",):  # sections added later: out of the hash when every field of
-        if not d.get(section, True):  # theirs is at its default (popped above)
+        fields = d.get(section)  # a section added later is absent from older runs
+        if fields is not None and fields.get(name, default) == default:
+            fields.pop(name, None)
+    for section in {s for s, _ in LATER_FIELDS}:  # a section added later (`ewc`) with every
+        if d.get(section) == {}:  # field at its default stays out of the hash as a whole
             d.pop(section)
     return d
 

@@ -243,7 +243,8 @@ class KnowledgeBase:
             if not path.exists() or manifest["sha256"].get(s["file"]) != _sha256(path):
                 raise KnowledgeError(f"{path}: missing or checksum mismatch (corrupt)")
             flat = load_file(str(path))
-            if state_template is not None and not any(k.startswith("state/") for k in flat):
+            if state_template is not None and not any(
+                    k == "state" or k.startswith("state/") for k in flat):
                 raise KnowledgeError(f"{path}: no method state stored (a knowledge base of "
                                      "another method?)")
             kb.entries.append(SkillEntry(

@@ -36,8 +36,10 @@ def main(kb_dir: str) -> None:
     kb = knowledge.KnowledgeBase.load(kb_dir, tmpl, base.constant_gates(pc),
                                       base_hash=knowledge.tree_hash(params))
     first = kb.entries[0].skill_id
-    demos = dataset.first_episodes(dataset.load(cfg.data.root, first), cfg.data.sim_episodes)
-    data = base.stage_data(tasks.make(first), demos, TextEncoder(cache_path=cfg.text_cache), pc)
+    env = tasks.make(first)
+    count = cfg.data.real_episodes if env.embodiment.name == "ur5" else cfg.data.sim_episodes
+    demos = dataset.first_episodes(dataset.load(cfg.data.root, first), count)
+    data = base.stage_data(env, demos, TextEncoder(cache_path=cfg.text_cache), pc)
     key = jax.random.key(0)
     theta_1 = kb.entries[0].adapters
     fisher = fisher_diagonal(training.bc_loss(pc))(theta_1, params, data.samples, key)

@@ -41,7 +41,7 @@ def main() -> None:
     runs = []
     for r in a.runs:
         cfg = json.loads((Path(r) / "progress.json").read_text())["config"]
-        runs.append((cfg.get("ewc", {}).get("lam", 1000.0), Path(r)))
+        runs.append((cfg["ewc"]["lam"], Path(r)))
     for lam, r in sorted(runs):
         print(row(r, "ewc", f"{lam:g}"))
 

@@ -27,15 +27,14 @@ from __future__ import annotations
 import functools
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sc_jax import knowledge, training
 from sc_jax import policy as policy_lib
+from sc_jax import training
 from sc_jax.methods import base
 from sc_jax.methods.seqft import SeqFT
 from sc_jax.text import TextEncoder
@@ -167,11 +166,9 @@ class EWC(SeqFT):
                           "seconds": time.perf_counter() - t0}
         return meta
 
-    def load(self, directory: str | Path) -> None:
-        template = policy_lib.init_adapters(jax.random.key(0), self.pc)
-        self.kb = knowledge.KnowledgeBase.load(
-            directory, template, base.constant_gates(self.pc),
-            base_hash=knowledge.tree_hash(self.base), state_template=template)
+    def state_template(self) -> Any:
+        """The running Fisher: shaped like the adapters."""
+        return policy_lib.init_adapters(jax.random.key(0), self.pc)
 
 
 @functools.lru_cache(maxsize=8)

@@ -91,10 +91,15 @@ class SeqFT:
     def save(self, directory: str | Path) -> Path:
         return self.kb.save(directory)
 
+    def state_template(self) -> Any:
+        """The structure of each snapshot's own arrays (`SkillEntry.state`; None: none)."""
+        return None
+
     def load(self, directory: str | Path) -> None:
         self.kb = knowledge.KnowledgeBase.load(
             directory, policy_lib.init_adapters(jax.random.key(0), self.pc),
-            base.constant_gates(self.pc), base_hash=knowledge.tree_hash(self.base))
+            base.constant_gates(self.pc), base_hash=knowledge.tree_hash(self.base),
+            state_template=self.state_template())
 
 
 @functools.lru_cache(maxsize=8)
