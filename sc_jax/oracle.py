@@ -345,16 +345,16 @@ class Oracle:
         for name, ad in (("base", zero), ("oracle", adapters)):
             t0 = time.time()
             res = self.rollout(env, key, episodes, ad, agent_ctx)
-            results[name] = _rates(res, time.time() - t0)
+            results[name] = rates(res, time.time() - t0)
         out = {"skill": skill, "name": env.name, "embodiment": env.embodiment.name,
-               "role": env.role, "config": config, "expert": _rates(expert, t_expert),
+               "role": env.role, "config": config, "expert": rates(expert, t_expert),
                **results}
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(out, indent=1))
         return out
 
 
-def _rates(res, seconds: float) -> dict:
+def rates(res, seconds: float) -> dict:
     from sc_jax.metrics import wilson_interval
 
     n, k = len(res.success), int(np.sum(res.success))
