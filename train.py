@@ -318,7 +318,7 @@ def ensure_demos(cfg: RunConfig, log: Log) -> dict:
 
 
 # What `--methods` can name; append only (`stage_key` folds in the place).
-METHODS = ("skillscrafter", "seqft", "lwf", "olora", "ewc")
+METHODS = ("skillscrafter", "seqft", "lwf", "olora", "ewc", "sdlora")
 
 
 def prepare_inputs(preset: str, skills) -> tuple[RunConfig, dict]:
@@ -421,13 +421,14 @@ def demo_oracle(skills, **overrides):
 
 
 def make_method(name: str, cfg: RunConfig, params, pc, encoder):
-    from sc_jax.methods import EWC, LwF, OLoRA, SeqFT, SkillsCrafter
+    from sc_jax.methods import EWC, LwF, OLoRA, SDLoRA, SeqFT, SkillsCrafter
 
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
     cls = {"skillscrafter": SkillsCrafter, "seqft": SeqFT, "lwf": LwF, "olora": OLoRA,
-           "ewc": EWC}[name]
-    if issubclass(cls, SkillsCrafter):  # O-LoRA + SkSA too: SkillsCrafter's routing options
+           "ewc": EWC, "sdlora": SDLoRA}[name]
+    # O-LoRA + SkSA and SD-LoRA + SkSA too: SkillsCrafter's routing options
+    if issubclass(cls, SkillsCrafter):
         return cls(cfg.skillscrafter, pc, params, cfg.train, encoder, progress=cfg.progress)
     if cls is EWC:
         return cls(pc, params, cfg.train, encoder, progress=cfg.progress, ewc=cfg.ewc)

@@ -9,6 +9,9 @@
   - `"weights": [T]` — `params["adapters"]` is then a stack of T skills' adapters (leading
     skill axis) and the episode uses their Eq. 12 aggregate `sc_jax.lora.Mixture` with its own
     weights (one shared copy of the stack, SPEC §3);
+  - `"map_weights"`: a tree like the stacked adapters with one `[T]` weight vector per adapted
+    map, in place of `"weights"` for the mixture (`"weights"` may still be there for routing
+    statistics): SD-LoRA's skill models, whose newest term has a per-map scale;
   - `"skill": []` int — `params["gates"]` is then stacked per skill (`[T, L]` or `GateNets`
     with leading `[T]`) and the episode uses that skill's gates (SPEC §4: top-1 skill's H).
   Other fields are carried along untouched, so routing code can add its own.
@@ -43,7 +46,12 @@ def agent_params(base: dict, adapters: Any = None, gates: policy_lib.Gates = Non
 def resolve(params: dict, context: dict) -> tuple[Any, policy_lib.Gates]:
     """The adapters and gates one episode uses (see the module docstring)."""
     adapters, gates = params["adapters"], params["gates"]
-    if "weights" in context:
+    if "map_weights" in context:  # one weight vector per adapted map (`methods.sdlora`)
+        if adapters is None:
+            raise ValueError("context has 'map_weights' but params has no adapters")
+        adapters = jax.tree.map(lambda l, w: lora_lib.Mixture(l, w), adapters,
+                                context["map_weights"], is_leaf=lora_lib.is_lora)
+    elif "weights" in context:
         if adapters is None:
             raise ValueError("context has mixture 'weights' but params has no adapters")
         adapters = lora_lib.mixture_tree(adapters, context["weights"])
