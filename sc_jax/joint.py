@@ -100,6 +100,7 @@ class Joint:
         self.cfg = cfg
         self.oracle = oracle_lib.Oracle(oracle_config(cfg))
         self.base_id = self.oracle.base_id
+        self._adapters: dict[int, tuple[object, dict]] = {}  # per seed, once loaded
 
     def demos(self) -> list:
         """The first `train_episodes` (`real_train_episodes` for UR5) demonstrations of each
@@ -139,6 +140,8 @@ class Joint:
         training record."""
         from sc_jax import checkpoint
 
+        if seed in self._adapters:
+            return self._adapters[seed]
         demos = self.demos()
         config = self.adapter_config(demos, seed)
         path = seed_dir(self.cfg.out, seed) / "adapter"
@@ -148,10 +151,12 @@ class Joint:
                     {k: meta["config"].get(k) for k in config}, config):
                 items, meta = checkpoint.restore(
                     path, kind=KIND, templates={"adapters": self.oracle.template})
-                return items["adapters"], meta["config"]["record"]
+                self._adapters[seed] = items["adapters"], meta["config"]["record"]
+                return self._adapters[seed]
         adapters, record = self.train_adapter(demos, seed)
         checkpoint.save(path, {"adapters": adapters}, kind=KIND,
                         config={**config, "record": record}, overwrite=True)
+        self._adapters[seed] = adapters, record
         return adapters, record
 
     def train_adapter(self, demos: list, seed: int) -> tuple[object, dict]:
@@ -336,6 +341,7 @@ def main(argv: list[str] | None = None) -> int:
 
     runtime.configure()
     import tasks
+    from sc_jax import checkpoint
     from tasks import dataset
 
     try:
@@ -359,7 +365,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(json.dumps({"skill": s, "seed": seed,
                                   "joint": r["joint"]["success"]}), flush=True)
                 runtime.relieve_map_pressure(where=f"after {s}, seed {seed}")
-    except dataset.DatasetError as err:
+    except (dataset.DatasetError, checkpoint.CheckpointError) as err:  # no demos, no base
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(write_report(cfg, joint.base_id, record))

@@ -151,7 +151,7 @@ def test_joint_trains_on_both_skills_and_evaluates_on_the_oracle_episodes(
     assert np.asarray(data.weight)[sum(n):].sum() == 0  # the padding does not train
 
     row = j.evaluate("S13", seed=0)
-    adapters, record = j.adapter(seed=0)  # from its checkpoint now
+    adapters, record = j.adapter(seed=0)  # the one it evaluated with
     assert record == row["config"]["adapter"] and record["samples"] == sum(n)
     assert record["samples_by_skill"] == {"S13": n[0], "S1": n[1]}
     assert len(record["epoch_nll"]) == 2 and np.isfinite(record["final"]["nll"])
@@ -181,6 +181,8 @@ def test_joint_trains_on_both_skills_and_evaluates_on_the_oracle_episodes(
         joint.Joint(dataclasses.replace(cfg, skills=("S2",))).demos()
 
 
-def test_cli_refuses_an_unknown_skill(capsys):
+def test_cli_refuses_an_unknown_skill_and_a_missing_base(capsys, tmp_path):
     assert joint.main(["--skills", "S99"]) == 2
     assert "S99" in capsys.readouterr().err
+    assert joint.main(["--base", str(tmp_path / "none"), "--out", str(tmp_path / "j")]) == 2
+    assert "no pretrained base" in capsys.readouterr().err
