@@ -56,6 +56,8 @@ class JointConfig:
     ema: float = 0.99  # EMA decay of the weights (0: the last iterate)
     batch_size: int = 32
     shift: float = 0.0  # `training.shift_scenes` half-range (m)
+    # LoRA rank of the one adapter; the scale s = α / r stays the base policy's (α = s·r).
+    # 8: one skill's adapter; 128: the parameters of SkillsCrafter's 16 rank-8 adapters.
     rank: int = 8
     episodes: int = 200  # evaluation episodes per skill
     replan_every: int = 1
@@ -68,14 +70,14 @@ class JointConfig:
 
 
 def oracle_config(cfg: JointConfig) -> oracle_lib.OracleConfig:
-    """The per-skill oracle of the same data size, optimisation and evaluation: the oracle that
-    `cfg`'s joint adapter is set against, and whose machinery (base, text encoder, compiled
-    epoch, rollouts) it uses."""
+    """The per-skill oracle (rank 8) of the same data size, optimisation and evaluation: the
+    oracle that `cfg`'s joint adapter is set against, and whose machinery (base, text encoder,
+    compiled epoch, rollouts) it uses."""
     return oracle_lib.OracleConfig(
         skills=cfg.skills, base=cfg.base, demos=cfg.demos, out=cfg.oracle or "runs/oracle",
         train_episodes=cfg.train_episodes, real_train_episodes=cfg.real_train_episodes,
         epochs=cfg.epochs, lr=cfg.lr, ema=cfg.ema, batch_size=cfg.batch_size, shift=cfg.shift,
-        rank=cfg.rank, episodes=cfg.episodes, replan_every=cfg.replan_every, split=cfg.split,
+        episodes=cfg.episodes, replan_every=cfg.replan_every, split=cfg.split,
         seeds=cfg.seeds, text_cache=cfg.text_cache, progress=cfg.progress)
 
 
@@ -95,11 +97,28 @@ class Joint:
     """The joint adapter of each seed (cached) and its evaluation on each skill (cached)."""
 
     def __init__(self, cfg: JointConfig):
+        import jax
+
+        from sc_jax import policy as policy_lib
+        from sc_jax import training
+
         if not cfg.skills:
             raise ValueError("joint training needs at least one skill (--skills)")
+        if cfg.rank < 1:
+            raise ValueError(f"rank must be ≥ 1, got {cfg.rank}")
         self.cfg = cfg
-        self.oracle = oracle_lib.Oracle(oracle_config(cfg))
-        self.base_id = self.oracle.base_id
+        self.oracle = o = oracle_lib.Oracle(oracle_config(cfg))
+        self.base_id = o.base_id
+        self.policy, self.epoch, self.template = o.policy, o.epoch, o.template
+        if cfg.rank != o.policy.lora_rank:
+            self.policy = dataclasses.replace(o.policy, lora_rank=cfg.rank,
+                                              lora_alpha=o.policy.lora_scale * cfg.rank)
+            loss = training.shifted_loss(training.bc_loss(self.policy, train="adapters"),
+                                         cfg.shift)
+            self.epoch = training.make_train_epoch(loss, o.opt, cfg.batch_size,
+                                                   mesh=training.host_mesh())
+            self.template = jax.eval_shape(
+                lambda: policy_lib.init_adapters(jax.random.key(0), self.policy))
         self._adapters: dict[int, tuple[object, dict]] = {}  # per seed, once loaded
 
     def demos(self) -> list:
@@ -129,7 +148,7 @@ class Joint:
 
     def adapter_config(self, demos: list, seed: int) -> dict:
         c = self.cfg
-        return {"base": self.base_id, "policy": dataclasses.asdict(self.oracle.policy),
+        return {"base": self.base_id, "policy": dataclasses.asdict(self.policy),
                 "data": [{"skill": d.skill_id, "sha256": d.meta["sha256"],
                           "episodes": d.num_episodes} for d in demos],
                 "train": {"epochs": c.epochs, "lr": c.lr, "batch_size": c.batch_size,
@@ -150,7 +169,7 @@ class Joint:
             if not checkpoint.config_mismatch(
                     {k: meta["config"].get(k) for k in config}, config):
                 items, meta = checkpoint.restore(
-                    path, kind=KIND, templates={"adapters": self.oracle.template})
+                    path, kind=KIND, templates={"adapters": self.template})
                 self._adapters[seed] = items["adapters"], meta["config"]["record"]
                 return self._adapters[seed]
         adapters, record = self.train_adapter(demos, seed)
@@ -168,8 +187,8 @@ class Joint:
         t0 = time.time()
         data = self.training_set(demos)
         k_init, k_fit = training_key(c, seed)
-        state = training.init_state(policy_lib.init_adapters(k_init, o.policy, c.rank), o.opt)
-        state, hist = training.fit(o.epoch, state, o.params, data, k_fit, c.epochs,
+        state = training.init_state(policy_lib.init_adapters(k_init, self.policy), o.opt)
+        state, hist = training.fit(self.epoch, state, o.params, data, k_fit, c.epochs,
                                    progress=c.progress, desc="joint LoRA")
         record = {"samples": int(data.count),
                   "samples_by_skill": {d.skill_id: int(d.num_steps) for d in demos},
@@ -196,7 +215,7 @@ class Joint:
         key = oracle_lib.episode_key(seed, skill)
         episodes = runner.sample_episodes(env, key, c.episodes, c.split)
         t0 = time.time()
-        res = self.oracle.rollout(env, key, episodes, adapters)
+        res = self.oracle.rollout(env, key, episodes, adapters, policy=self.policy)
         out = {"skill": skill, "name": env.name, "embodiment": env.embodiment.name,
                "role": env.role, "config": config,
                "joint": oracle_lib.rates(res, time.time() - t0)}

@@ -176,6 +176,11 @@ def test_joint_trains_on_both_skills_and_evaluates_on_the_oracle_episodes(
         assert joint.Joint(cfg).evaluate("S13", seed=0) == json.loads(json.dumps(row))
     other = joint.Joint(dataclasses.replace(cfg, epochs=3))
     assert len(other.adapter(seed=0)[1]["epoch_nll"]) == 3  # retrained, not served
+    # Another rank: its own adapter shape, the base policy's scale s = α / r kept.
+    wide = joint.Joint(dataclasses.replace(cfg, rank=16, out=str(tmp_path / "joint16")))
+    assert wide.policy.lora_rank == 16 and wide.policy.lora_scale == pc.lora_scale
+    assert all(a.A.shape[0] == 16 for a in jax.tree.leaves(
+        wide.adapter(seed=0)[0], is_leaf=lambda x: hasattr(x, "B")))
     # Without the skill's demonstrations: a clear error that names the command to make them.
     with pytest.raises(dataset.DatasetError, match="python -m tasks.generate --skill S2"):
         joint.Joint(dataclasses.replace(cfg, skills=("S2",))).demos()
