@@ -288,9 +288,16 @@ def summarize(cfg: JointConfig, base_id: str) -> dict:
         per_skill[s.skill_id] = row
     trained = [s for s, r in per_skill.items() if r["trained"]]
     paired = [s for s in trained if per_skill[s]["oracle"] is not None]
+    by_seed = {}  # a seed's mean over the trained skills, where it has every one of them
+    for seed in cfg.seeds:
+        vals = [dict(zip(per_skill[s]["seeds"], per_skill[s]["joint_by_seed"],
+                         strict=True)).get(seed) for s in trained]
+        if trained and all(v is not None for v in vals):
+            by_seed[seed] = float(np.mean(vals))
     mean = lambda key, skills: (float(np.mean([per_skill[s][key] for s in skills]))  # noqa: E731
                                 if skills else None)
     return {"per_skill": per_skill, "notes": notes, "trained": trained, "paired": paired,
+            "joint_by_seed": by_seed,
             "joint_mean": mean("joint", trained), "paired_joint": mean("joint", paired),
             "paired_oracle": mean("oracle", paired)}
 
@@ -332,8 +339,9 @@ def write_report(cfg: JointConfig, base_id: str, record: dict | None = None) -> 
             f"{pct(r['ci95'][0])}–{pct(r['ci95'][1])} | {pct(r['oracle'])} | "
             f"{'—' if diff is None else f'{100 * diff:+.1f}'} | {pct(r['expert'])} |")
     if summ["trained"]:
+        per = ", ".join(f"seed {k}: {pct(v)}" for k, v in summ["joint_by_seed"].items())
         lines += ["", f"Mean over the trained skills evaluated ({len(summ['trained'])}): joint "
-                  f"{pct(summ['joint_mean'])}."]
+                  f"{pct(summ['joint_mean'])}" + (f" (per seed: {per})." if per else ".")]
     if summ["paired"]:
         j, o = summ["paired_joint"], summ["paired_oracle"]
         ratio = f"{j / o:.2f}" if o else "—"

@@ -87,6 +87,8 @@ def test_report_sets_joint_beside_the_matching_oracle(tmp_path):
     assert s["notes"] == {"S2": "oracle trained otherwise (epochs)"}
     assert not s["per_skill"]["S17"]["trained"] and s["trained"] == ["S1", "S2"]
     assert s["joint_mean"] == pytest.approx((0.35 + 0.10) / 2)  # S17 is not trained
+    # Seed 0 has both trained skills: (0.40 + 0.10) / 2; seed 1 has no S2 on this base.
+    assert s["joint_by_seed"] == {0: pytest.approx(0.25)}
     assert s["paired"] == ["S1"] and s["paired_oracle"] == pytest.approx(0.60)
     # The pooled Wilson interval of 140 successes in 400 (textbook formula, by hand):
     # p = .35, z = 1.96: centre (.35 + 1.96²/800) / (1 + 1.96²/400) = .35143, half-width
@@ -97,6 +99,7 @@ def test_report_sets_joint_beside_the_matching_oracle(tmp_path):
     assert "| S1 | open-drawer | franka | yes | 400 | 35.0 | 40.0 / 30.0 | 30.5–39.8 | 60.0 | " \
            "-25.0 | 95.0 |" in text
     assert "joint 35.0, oracle 60.0, joint/oracle = 0.58" in text
+    assert "joint 22.5 (per seed: seed 0: 25.0)." in text
     assert "S2: oracle trained otherwise (epochs)" in text
     # An oracle evaluated on other episodes (another count) does not match either.
     (oracle.skill_dir(cfg.oracle, 0, "S1") / "eval.json").write_text(
