@@ -85,7 +85,7 @@ def seed_dir(out: str | Path, seed: int) -> Path:
     return Path(out) / f"seed{seed}"
 
 
-def training_key(cfg: JointConfig, seed: int):
+def training_key(seed: int):
     """`(k_init, k_fit)`: the keys of the joint LoRA's init and minibatch order for `seed`.
     Folded with 0, a number no skill has, so they differ from every oracle's keys."""
     import jax
@@ -186,7 +186,7 @@ class Joint:
         c, o = self.cfg, self.oracle
         t0 = time.time()
         data = self.training_set(demos)
-        k_init, k_fit = training_key(c, seed)
+        k_init, k_fit = training_key(seed)
         state = training.init_state(policy_lib.init_adapters(k_init, self.policy), o.opt)
         state, hist = training.fit(self.epoch, state, o.params, data, k_fit, c.epochs,
                                    progress=c.progress, desc="joint LoRA")
