@@ -276,16 +276,14 @@ def _oracle_mismatch(cfg, skill: str, odir: Path) -> str | None:
         o = json.loads(path.read_text())["config"]
     except (OSError, ValueError, KeyError):
         return f"{path} is unreadable"
-    oc = oracle_lib.config_for(cfg.data, cfg.train)
-    want = {"demonstrations": oracle_lib.train_episodes(oc, skill),
-            **oracle_lib.read_train_key(oracle_lib.train_key(oc, skill, seed=0))}
-    try:
-        got = {"demonstrations": o["data"]["episodes"], **oracle_lib.read_train_key(o["train"])}
-    except (KeyError, TypeError):
+    if not isinstance(o, dict) or not isinstance(o.get("data"), dict) or "train" not in o:
         return f"{path} has no training record"
-    checked = ("demonstrations", "epochs", "lr", "batch_size", "ema", "shift")
-    bad = [f"{k} {got.get(k)} (run {want[k]})" for k in checked if got.get(k) != want[k]]
-    return ", ".join(bad) if bad else None
+    oc = oracle_lib.config_for(cfg.data, cfg.train)
+    # The seed is the directory's (`seed<N>`), the rank the oracle's own: neither is compared.
+    checked = ("episodes", "epochs", "lr", "batch_size", "ema", "shift")
+    bad = oracle_lib.training_mismatch(oc, skill, 0, o, checked)
+    return ", ".join(f"{'demonstrations' if k == 'episodes' else k} {got} (run {want})"
+                     for k, got, want in bad) or None
 
 
 def oracle_comparison(runs: list[str], oracle: str) -> str:

@@ -242,13 +242,9 @@ def oracle_row(cfg: JointConfig, base_id: str, skill: str, seed: int) -> tuple[d
     if got_eval != want_eval:
         bad = [k for k in want_eval if got_eval[k] != want_eval[k]]
         return None, "oracle evaluated otherwise (" + ", ".join(bad) + ")"
-    want = {"episodes": oracle_lib.train_episodes(oc, skill),
-            **oracle_lib.read_train_key(oracle_lib.train_key(oc, skill, seed))}
-    got = {"episodes": trained.get("data", {}).get("episodes"),
-           **oracle_lib.read_train_key(trained.get("train", {}))}
-    bad = [k for k in want if got.get(k) != want[k]]
+    bad = oracle_lib.training_mismatch(oc, skill, seed, trained)
     if bad:
-        return None, "oracle trained otherwise (" + ", ".join(bad) + ")"
+        return None, "oracle trained otherwise (" + ", ".join(k for k, _, _ in bad) + ")"
     return ev, ""
 
 

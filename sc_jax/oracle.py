@@ -96,6 +96,20 @@ def read_train_key(stored: dict) -> dict:
     return {**OPTIONAL_TRAIN, **stored}
 
 
+def training_mismatch(cfg: OracleConfig, skill: str, seed: int, stored: dict,
+                      keys: tuple[str, ...] | None = None) -> list[tuple[str, object, object]]:
+    """Where a cached LoRA of `skill` was trained otherwise than `cfg` trains it for `seed`:
+    `(field, stored value, cfg's value)` for each differing field of `keys` (default: all of
+    them), in order. The fields are `"episodes"` (the demonstrations it trained on) and those of
+    `train_key`. `stored` is the LoRA's `config.json` `"config"`; a field it lacks is None.
+    Used by `evaluate.py --compare --oracle` and `sc_jax.joint` to pair an oracle with a run."""
+    want = {"episodes": train_episodes(cfg, skill), **read_train_key(train_key(cfg, skill, seed))}
+    data, train = stored.get("data"), stored.get("train")
+    got = {"episodes": data.get("episodes") if isinstance(data, dict) else None,
+           **read_train_key(train if isinstance(train, dict) else {})}
+    return [(k, got.get(k), want[k]) for k in (keys or tuple(want)) if got.get(k) != want[k]]
+
+
 def command(cfg: OracleConfig) -> str:
     """The `python -m sc_jax.oracle` command line that trains `cfg`: its fields that differ
     from `OracleConfig`'s defaults, as the tyro options of `main`."""

@@ -119,6 +119,26 @@ def test_train_key_writes_the_optional_fields_only_when_set():
     assert oracle.read_train_key(key) == key
 
 
+def test_training_mismatch_lists_the_fields_trained_otherwise():
+    """The one check `evaluate.py --compare --oracle` and `sc_jax.joint` pair an oracle with:
+    each differing field as (stored, wanted), in `keys`' order; a missing field is None; an
+    oracle cached before the optional fields counts them at their defaults."""
+    cfg = oracle.OracleConfig(train_episodes=70, real_train_episodes=30, epochs=7, real_epochs=3,
+                              lr=2e-3, batch_size=16)
+    stored = {"data": {"episodes": 30}, "train": {"epochs": 3, "lr": 2e-3, "batch_size": 16,
+                                                  "rank": 8, "seed": 1}}
+    assert oracle.training_mismatch(cfg, "S14", 1, stored) == []  # the UR5 sizes
+    assert oracle.training_mismatch(cfg, "S2", 1, stored) == [("episodes", 30, 70),
+                                                              ("epochs", 3, 7)]
+    assert oracle.training_mismatch(cfg, "S14", 2, stored) == [("seed", 1, 2)]
+    assert oracle.training_mismatch(cfg, "S14", 2, stored, ("episodes", "lr")) == []
+    ema = dataclasses.replace(cfg, ema=0.99)
+    assert oracle.training_mismatch(ema, "S14", 1, stored) == [("ema", 0.0, 0.99)]
+    assert oracle.training_mismatch(cfg, "S14", 1, {"data": {}, "train": {"epochs": 3}}) == [
+        ("episodes", None, 30), ("lr", None, 2e-3), ("batch_size", None, 16), ("rank", None, 8),
+        ("seed", None, 1)]
+
+
 def test_oracle_trains_evaluates_on_its_episodes_and_caches(tmp_path, monkeypatch, tiny_base):
     """End to end on a tiny random base: train S13's LoRA, evaluate expert / base / oracle, and
     check the rows against rollouts made here from the library's parts (the episodes of

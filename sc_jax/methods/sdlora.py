@@ -59,7 +59,7 @@ def normalised(adapters: Any) -> Any:
         inv = jnp.where(n > 0, 1.0 / jnp.where(n > 0, n, 1.0), 0.0)
         return lora_lib.LoRA(A=l.A, B=l.B * inv[..., None, None])
 
-    return jax.tree.map(one, adapters, is_leaf=lambda x: isinstance(x, lora_lib.LoRA))
+    return jax.tree.map(one, adapters, is_leaf=lora_lib.is_lora)
 
 
 def stage_weights(alpha: jax.Array, t: jax.Array) -> jax.Array:
@@ -126,11 +126,19 @@ class SDLoRA(SkillsCrafter):
         self._params_cache = None
         return meta
 
+    def _stack(self) -> tuple[Any, Any]:
+        """`(directions(), map_norms of the raw stack)`, made once per knowledge-base size (the
+        knowledge base only grows, and `learn` / `load` reset the cache)."""
+        if self._params_cache is None or self._params_cache[0] != len(self.kb):
+            raw = base.pad_stack([e.adapters for e in self.kb.entries], self.cfg.t_max,
+                                 base.zero_adapters(self.pc))
+            params = {"base": self.base, "adapters": normalised(raw), "gates": None}
+            self._params_cache = (len(self.kb), params, map_norms(raw))
+        return self._params_cache[1]["adapters"], self._params_cache[2]
+
     def directions(self) -> Any:
         """The learned skills' normalised directions, stacked and zero-padded to T_max."""
-        zero = base.zero_adapters(self.pc)
-        return normalised(base.pad_stack([e.adapters for e in self.kb.entries],
-                                         self.cfg.t_max, zero))
+        return self._stack()[0]
 
     def alphas(self) -> np.ndarray:
         """`[T_max, T_max]`: row k the α^{(k)} of skill k's model (zeros past k and for the
@@ -141,25 +149,21 @@ class SDLoRA(SkillsCrafter):
         return out
 
     def agent_params(self) -> dict:
-        if self._params_cache is not None and self._params_cache[0] == len(self.kb):
-            return self._params_cache[1]
-        params = {"base": self.base, "adapters": self.directions(), "gates": None}
-        self._params_cache = (len(self.kb), params)
-        return params
+        self._stack()
+        return self._params_cache[1]
 
     def model_weights(self, skills: np.ndarray) -> Any:
         """Per-map mixture weights over `directions()` of skill `skills [N]`'s model: a tree
         like the adapters with leaves `[N, T_max]` (see the module docstring)."""
         t_max = self.cfg.t_max
-        raw = base.pad_stack([e.adapters for e in self.kb.entries], t_max,
-                             base.zero_adapters(self.pc))
+        norms = self._stack()[1]
         alphas = self.alphas()[skills]  # [N, T]
         own = np.arange(t_max)[None, :] == np.asarray(skills)[:, None]  # [N, T]
 
         def one(n: jax.Array) -> jax.Array:
             return jnp.asarray(np.where(own, alphas * np.asarray(n)[None, :], alphas))
 
-        return jax.tree.map(one, map_norms(raw))
+        return jax.tree.map(one, norms)
 
     def episode_context(self, env: SkillEnv, episodes: runner.Episodes,
                         upto: int | None = None) -> dict:
