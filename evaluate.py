@@ -4,6 +4,7 @@
     python evaluate.py runs/demo --episodes 400    # more episodes per skill
     python evaluate.py --compare runs/a runs/b     # several evaluated runs in one table
     python evaluate.py --compare runs/a runs/b --oracle runs/oracle   # … against the oracle
+    python evaluate.py --compare runs/a runs/b --joint runs/joint     # … the multi-task bound
     python evaluate.py runs/demo --routing top --skills S17 S18   # TOP at inference only
     python evaluate.py runs/demo --embed bare     # route without the embodiment mask
     python evaluate.py runs/demo --route "open the drawer" --embodiment franka   # SkSI routing
@@ -286,22 +287,14 @@ def _oracle_mismatch(cfg, skill: str, odir: Path) -> str | None:
                      for k, got, want in bad) or None
 
 
-def oracle_comparison(runs: list[str], oracle: str) -> str:
-    """Each evaluated run's methods against the per-skill oracle of the run's seed.
-
-    `oracle` is the `--out` directory of `python -m sc_jax.oracle`: one `seed<N>/<skill>/eval.json`
-    per trained oracle. For a run of seed N this takes `seed<N>`, checks that its LoRAs were
-    trained on the base the run's knowledge base was learned on, with the run's demonstration
-    count, epochs, learning rate, batch size, weight EMA and scene shift, and compares the mean
-    ASR over the run's stream skills with the oracle's mean over the same skills (issue 6's
-    "SkillsCrafter ≥ 85% of the per-skill oracle"). The two are measured on different episodes
-    (`sc_jax.oracle.episode_key`, `sc_jax.evaluation.episode_key`), each over its own count.
-    Raises if a stream skill has no oracle, or it was trained otherwise or on another base.
-    """
+def _bound_comparison(runs: list[str], where: str, what: str, reference) -> str:
+    """Each evaluated run's methods against an upper bound of the run's seed in `where` (the
+    per-skill oracle, or the multi-task joint bound: `what` names it in the table).
+    `reference(cfg, r, seed, stream)` gives the bound for run `r` (config `cfg`) as `({skill:
+    success}, episodes per skill, {base short hash: the directory trained on it})`, or raises."""
     import numpy as np
 
     import train as train_mod
-    from sc_jax import oracle as oracle_lib
 
     def ratio(a: float, o: float) -> str:
         return f"{a / o:.2f}" if o > 0 else "n/a"
@@ -315,6 +308,69 @@ def oracle_comparison(runs: list[str], oracle: str) -> str:
         path = run / "results.json"
         if not path.exists():
             raise FileNotFoundError(f"{path} missing: evaluate {r} first")
+        ref, n, bases = reference(cfg, r, seed, stream)
+        for name, res in json.loads(path.read_text()).items():
+            base_hash = _kb_base_hash(run, name)
+            if base_hash is None:
+                unchecked.append(f"{run.name}/{name}")
+            for base, d in bases.items():
+                if base_hash is not None and not base_hash.startswith(base):
+                    raise ValueError(f"{d} was trained on base {base}, "
+                                     f"{r}/{name} on {base_hash[:16]}: not comparable")
+            ps = res["summary"]["per_skill"]
+            missing = [s for s in stream if s not in ps]
+            if missing:
+                raise ValueError(f"{r}/{name} has no final ASR for {', '.join(missing)}")
+            # Means as `sc_jax.evaluation.summarize` takes them, so that the run's own
+            # "mean ASR S1–S16" and this one agree to the last digit.
+            asr = float(np.mean([ps[s]["asr"] for s in stream]))
+            ora = float(np.mean([ref[s] for s in stream]))
+            label = f"{run.name}/{name}"
+            rows.append(f"| {label} | {seed} | {len(stream)} | {100 * asr:.1f} | {100 * ora:.1f} "
+                        f"| {ratio(asr, ora)} | {n} |")
+            diffs.append((label, {s: ps[s]["asr"] - ref[s] for s in stream}))
+            by_method.setdefault(name, []).append((asr, ora))
+            skills_all += [s for s in stream if s not in skills_all]
+    lines = [f"### Against the {what} (`{where}`, each run's seed)", "",
+             f"| Run / method | seed | skills | mean ASR | {what.split()[-1]} mean | ratio "
+             f"| {what.split()[-1]} episodes |",
+             "|---|---|---|---|---|---|---|", *rows]
+    for name, pairs in by_method.items():
+        if len(pairs) > 1:
+            a = sum(p[0] for p in pairs) / len(pairs)
+            o = sum(p[1] for p in pairs) / len(pairs)
+            lines += ["", f"- {name}, mean over the {len(pairs)} runs: {100 * a:.1f}% against the "
+                      f"{what.split()[-1]}'s {100 * o:.1f}% (ratio {ratio(a, o)})"]
+    if unchecked:
+        lines += ["", f"- base not checked (no readable knowledge base): {', '.join(unchecked)}"]
+    lines += ["", f"ASR − {what.split()[-1]}, points per skill:", "",
+              "| Run / method | " + " | ".join(skills_all) + " |",
+              "|---|" + "---|" * len(skills_all)]
+    for label, d in diffs:
+        lines.append(f"| {label} | " + " | ".join(f"{100 * d[s]:+.1f}" if s in d else "–"
+                                                  for s in skills_all) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _episodes_label(counts) -> str:
+    return "/".join(str(k) for k in sorted(set(counts)))
+
+
+def oracle_comparison(runs: list[str], oracle: str) -> str:
+    """Each evaluated run's methods against the per-skill oracle of the run's seed.
+
+    `oracle` is the `--out` directory of `python -m sc_jax.oracle`: one `seed<N>/<skill>/eval.json`
+    per trained oracle. For a run of seed N this takes `seed<N>`, checks that its LoRAs were
+    trained on the base the run's knowledge base was learned on, with the run's demonstration
+    count, epochs, learning rate, batch size, weight EMA and scene shift, and compares the mean
+    ASR over the run's stream skills with the oracle's mean over the same skills (issue 6's
+    "SkillsCrafter ≥ 85% of the per-skill oracle"). The two are measured on different episodes
+    (`sc_jax.oracle.episode_key`, `sc_jax.evaluation.episode_key`), each over its own count.
+    Raises if a stream skill has no oracle, or it was trained otherwise or on another base.
+    """
+    from sc_jax import oracle as oracle_lib
+
+    def reference(cfg, r, seed, stream):
         odir = Path(oracle) / f"seed{seed}"
         missing = [s for s in stream if not (odir / s / "eval.json").exists()]
         if missing:
@@ -329,48 +385,57 @@ def oracle_comparison(runs: list[str], oracle: str) -> str:
             if why:
                 raise ValueError(f"{odir / s} was not trained as {r} trains {s}: {why}")
         # The bases the oracles were trained on (a short hash each), with a skill of each.
-        oracle_bases = {e["config"]["base"]: s for s, e in orc.items()}
-        for name, res in json.loads(path.read_text()).items():
-            base_hash = _kb_base_hash(run, name)
-            if base_hash is None:
-                unchecked.append(f"{run.name}/{name}")
-            for base, s in oracle_bases.items():
-                if base_hash is not None and not base_hash.startswith(base):
-                    raise ValueError(f"{odir / s} was trained on base {base}, "
-                                     f"{r}/{name} on {base_hash[:16]}: not comparable")
-            ps = res["summary"]["per_skill"]
-            missing = [s for s in stream if s not in ps]
-            if missing:
-                raise ValueError(f"{r}/{name} has no final ASR for {', '.join(missing)}")
-            # Means as `sc_jax.evaluation.summarize` takes them, so that the run's own
-            # "mean ASR S1–S16" and this one agree to the last digit.
-            asr = float(np.mean([ps[s]["asr"] for s in stream]))
-            ora = float(np.mean([orc[s]["oracle"]["success"] for s in stream]))
-            label = f"{run.name}/{name}"
-            n = "/".join(str(k) for k in sorted({orc[s]["oracle"]["n"] for s in stream}))
-            rows.append(f"| {label} | {seed} | {len(stream)} | {100 * asr:.1f} | {100 * ora:.1f} "
-                        f"| {ratio(asr, ora)} | {n} |")
-            diffs.append((label, {s: ps[s]["asr"] - orc[s]["oracle"]["success"] for s in stream}))
-            by_method.setdefault(name, []).append((asr, ora))
-            skills_all += [s for s in stream if s not in skills_all]
-    lines = [f"### Against the per-skill oracle (`{oracle}`, each run's seed)", "",
-             "| Run / method | seed | skills | mean ASR | oracle mean | ratio | oracle episodes |",
-             "|---|---|---|---|---|---|---|", *rows]
-    for name, pairs in by_method.items():
-        if len(pairs) > 1:
-            a = sum(p[0] for p in pairs) / len(pairs)
-            o = sum(p[1] for p in pairs) / len(pairs)
-            lines += ["", f"- {name}, mean over the {len(pairs)} runs: {100 * a:.1f}% against the "
-                      f"oracle's {100 * o:.1f}% (ratio {ratio(a, o)})"]
-    if unchecked:
-        lines += ["", f"- base not checked (no readable knowledge base): {', '.join(unchecked)}"]
-    lines += ["", "ASR − oracle, points per skill:", "",
-              "| Run / method | " + " | ".join(skills_all) + " |",
-              "|---|" + "---|" * len(skills_all)]
-    for label, d in diffs:
-        lines.append(f"| {label} | " + " | ".join(f"{100 * d[s]:+.1f}" if s in d else "–"
-                                                  for s in skills_all) + " |")
-    return "\n".join(lines) + "\n"
+        bases = {e["config"]["base"]: odir / s for s, e in orc.items()}
+        return ({s: e["oracle"]["success"] for s, e in orc.items()},
+                _episodes_label(e["oracle"]["n"] for e in orc.values()), bases)
+
+    return _bound_comparison(runs, oracle, "per-skill oracle", reference)
+
+
+def joint_comparison(runs: list[str], joint: str) -> str:
+    """Each evaluated run's methods against the multi-task joint bound of the run's seed.
+
+    `joint` is the `--out` directory of `python -m sc_jax.joint`: `seed<N>/adapter` (one LoRA
+    trained on every stream skill at once) and `seed<N>/<skill>/eval.json`. For a run of seed
+    N this checks that the adapter was trained on the run's base, on the run's stream skills
+    with its demonstration counts, epochs, learning rate, batch size, weight EMA and scene
+    shift (any rank), that each stream skill was evaluated with that adapter, and compares the
+    mean ASRs over the stream as `oracle_comparison` does. Raises otherwise, with the command
+    that makes the bound the run's way when it is missing.
+    """
+    from sc_jax import checkpoint
+    from sc_jax import joint as joint_lib
+
+    def reference(cfg, r, seed, stream):
+        jdir = joint_lib.seed_dir(joint, seed)
+        want = joint_lib.config_for(cfg.data, cfg.train, base=cfg.pretrain.out, seeds=(seed,),
+                                    skills=tuple(stream), out=joint)
+        try:
+            stored = checkpoint.load_config(jdir / "adapter", joint_lib.KIND)["config"]
+        except (checkpoint.CheckpointError, KeyError) as err:
+            raise FileNotFoundError(
+                f"{jdir} has no joint adapter ({r} is of seed {seed}: {err}); make it as the "
+                f"run trains its stages: `{joint_lib.command(want)}`") from None
+        bad = joint_lib.training_mismatch(want, stored)
+        if bad:
+            raise ValueError(f"{jdir / 'adapter'} was not trained as {r} trains its stages: "
+                             + ", ".join(f"{k} {got} (run {w})" for k, got, w in bad))
+        evals = {}
+        for s in stream:
+            try:
+                ev = json.loads((jdir / s / "eval.json").read_text())
+            except (OSError, ValueError):
+                ev = None
+            if ev is None or ev.get("config", {}).get("adapter") != stored.get("record"):
+                raise FileNotFoundError(
+                    f"{jdir / s} has no evaluation of {jdir / 'adapter'}; evaluate it: "
+                    f"`{joint_lib.command(want)}`")
+            evals[s] = ev
+        return ({s: e["joint"]["success"] for s, e in evals.items()},
+                _episodes_label(e["joint"]["n"] for e in evals.values()),
+                {stored.get("base"): jdir / "adapter"})
+
+    return _bound_comparison(runs, joint, "multi-task joint", reference)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -385,6 +450,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--oracle", metavar="DIR",
                    help="with --compare: set each run against the per-skill oracle of its seed "
                         "in DIR (`python -m sc_jax.oracle --out DIR`)")
+    p.add_argument("--joint", metavar="DIR",
+                   help="with --compare: set each run against the multi-task joint bound of its "
+                        "seed in DIR (`python -m sc_jax.joint --out DIR`)")
     p.add_argument("--routing", choices=ROUTINGS,
                    help="re-evaluate SkillsCrafter with this SkSA rule at inference only "
                         "(report in RUN/eval_ROUTING/)")
@@ -397,13 +465,16 @@ def main(argv: list[str] | None = None) -> int:
                    help="the robot the --route instructions are for")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
-    if a.oracle and not a.compare:
-        p.error("--oracle goes with --compare RUN …")
+    for flag, given in (("--oracle", a.oracle), ("--joint", a.joint)):
+        if given and not a.compare:
+            p.error(f"{flag} goes with --compare RUN …")
     if a.compare:
         try:  # both tables are made before either prints
             tables = [compare(a.compare)]
             if a.oracle:
                 tables.append(oracle_comparison(a.compare, a.oracle))
+            if a.joint:
+                tables.append(joint_comparison(a.compare, a.joint))
             print("\n".join(tables))
         except (FileNotFoundError, ValueError) as err:
             print(f"error: {err}", file=sys.stderr)

@@ -81,6 +81,40 @@ def oracle_config(cfg: JointConfig) -> oracle_lib.OracleConfig:
         seeds=cfg.seeds, text_cache=cfg.text_cache, progress=cfg.progress)
 
 
+def config_for(data, train, **overrides) -> JointConfig:
+    """The joint bound of a stream run (as `oracle.config_for` is its oracle): `data` a
+    `train.DataConfig`, `train` a `training.TrainConfig`; `overrides`: any other field."""
+    return JointConfig(**{"demos": data.root, "train_episodes": data.sim_episodes,
+                          "real_train_episodes": data.real_episodes, "epochs": train.epochs,
+                          "lr": train.lr, "batch_size": train.batch_size, "ema": train.ema,
+                          "shift": train.shift, **overrides})
+
+
+def command(cfg: JointConfig) -> str:
+    """The `python -m sc_jax.joint` command line that trains and evaluates `cfg`."""
+    return oracle_lib.command(cfg, module="sc_jax.joint")
+
+
+def training_mismatch(cfg: JointConfig, stored: dict) -> list[tuple[str, object, object]]:
+    """Where a cached joint adapter (its `config.json` `"config"`, `stored`) was trained
+    otherwise than `cfg` trains it: `(field, stored, cfg's)` for the skills, each skill's
+    demonstrations (`episodes S13`) and the optimisation (epochs, lr, batch size, EMA, shift).
+    The rank and the seed are not compared (the seed is the directory's)."""
+    oc = oracle_config(cfg)
+    data = stored.get("data") if isinstance(stored.get("data"), list) else []
+    got = {d.get("skill"): d.get("episodes") for d in data if isinstance(d, dict)}
+    bad = []
+    if sorted(got) != sorted(cfg.skills):
+        bad.append(("skills", " ".join(sorted(got, key=str)), " ".join(sorted(cfg.skills))))
+    bad += [(f"episodes {s}", got[s], oracle_lib.train_episodes(oc, s))
+            for s in cfg.skills if s in got and got[s] != oracle_lib.train_episodes(oc, s)]
+    train = stored.get("train") if isinstance(stored.get("train"), dict) else {}
+    optimisation = ("epochs", "lr", "batch_size", "ema", "shift")
+    bad += [(k, train.get(k), getattr(cfg, k)) for k in optimisation
+            if train.get(k) != getattr(cfg, k)]
+    return bad
+
+
 def seed_dir(out: str | Path, seed: int) -> Path:
     return Path(out) / f"seed{seed}"
 

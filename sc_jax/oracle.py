@@ -110,11 +110,12 @@ def training_mismatch(cfg: OracleConfig, skill: str, seed: int, stored: dict,
     return [(k, got.get(k), want[k]) for k in (keys or tuple(want)) if got.get(k) != want[k]]
 
 
-def command(cfg: OracleConfig) -> str:
-    """The `python -m sc_jax.oracle` command line that trains `cfg`: its fields that differ
-    from `OracleConfig`'s defaults, as the tyro options of `main`."""
-    default, words = OracleConfig(), []
-    for f in dataclasses.fields(OracleConfig):
+def command(cfg, module: str = "sc_jax.oracle") -> str:
+    """The `python -m <module>` command line that runs the config dataclass `cfg` (an
+    `OracleConfig`, or `sc_jax.joint.JointConfig` with `module="sc_jax.joint"`): its fields that
+    differ from the class's defaults, as the tyro options of the module's `main`."""
+    default, words = type(cfg)(), []
+    for f in dataclasses.fields(cfg):
         v = getattr(cfg, f.name)
         if v == getattr(default, f.name):
             continue
@@ -125,7 +126,7 @@ def command(cfg: OracleConfig) -> str:
             words += [flag, *map(str, v)]
         else:
             words += [flag, f"{v:g}" if isinstance(v, float) else str(v)]
-    return "python -m sc_jax.oracle " + " ".join(words)
+    return f"python -m {module} " + " ".join(words)
 
 
 def episode_key(seed: int, skill: str):

@@ -226,3 +226,94 @@ def test_compare_against_the_oracle_of_each_runs_seed(tmp_path, capsys):
     assert evaluate.main(["--compare", b, "--oracle", str(tmp_path / "other")]) == 2
     out, err = capsys.readouterr()
     assert out == "" and "seed1 has no oracle of S1, S2" in err
+
+
+def _fake_joint(root, seed, success, base="ab" * 8, episodes=None, epochs=10, ema=0.0,
+                rank=8, stale=()):
+    """A joint bound's cache as `sc_jax.joint` leaves it: the adapter's checkpoint (its
+    config as `Joint.adapter_config` writes it) and one evaluation per skill of `success`;
+    `stale`: skills whose evaluation is of another adapter (another training record)."""
+    import json
+
+    import numpy as np
+
+    from sc_jax import checkpoint, joint
+
+    episodes = episodes or {s: 50 if s in ("S13", "S14") else 100 for s in success
+                            if s not in ("S17", "S18")}  # evaluated, never trained
+    record = {"samples": 123, "epoch_nll": [2.5, 2.4]}
+    config = {"base": base, "data": [{"skill": s, "sha256": {}, "episodes": n}
+                                     for s, n in episodes.items()],
+              "train": {"epochs": epochs, "lr": 1e-3, "batch_size": 32, "rank": rank,
+                        "ema": ema, "shift": 0.0, "seed": seed}, "record": record}
+    d = joint.seed_dir(root, seed)
+    checkpoint.save(d / "adapter", {"adapters": {"w": np.zeros(2, np.float32)}},
+                    kind=joint.KIND, config=config, overwrite=True)
+    for s, p in success.items():
+        (d / s).mkdir(parents=True, exist_ok=True)
+        rec = {**record, "samples": 7} if s in stale else record
+        (d / s / "eval.json").write_text(json.dumps(
+            {"config": {"base": base, "seed": seed, "adapter": rec},
+             "joint": {"success": p, "n": 200}}))
+
+
+def test_compare_against_the_joint_bound_of_each_runs_seed(tmp_path, capsys):
+    import re
+    import shlex
+
+    import pytest
+    import tyro
+
+    import evaluate
+    import train
+    from sc_jax import joint
+
+    a = _fake_run(tmp_path, "a", 0, {"S1": 0.5, "S2": 0.1})
+    b = _fake_run(tmp_path, "b", 1, {"S1": 0.3, "S13": 0.1})
+    jnt = tmp_path / "joint"
+    _fake_joint(jnt, 0, {"S1": 0.2, "S2": 0.1, "S17": 0.0}, rank=128)  # any rank
+    _fake_joint(jnt, 1, {"S1": 0.4, "S13": 0.4})
+    md = evaluate.joint_comparison([a, b], str(jnt))
+    assert md.startswith("### Against the multi-task joint (")
+    assert "| Run / method | seed | skills | mean ASR | joint mean | ratio | joint episodes |" in md
+    # Seed 0: (50 + 10) / 2 = 30 against (20 + 10) / 2 = 15, ratio 2.00; seed 1: 20 against 40.
+    assert "| a/skillscrafter | 0 | 2 | 30.0 | 15.0 | 2.00 | 200 |" in md
+    assert "| b/skillscrafter | 1 | 2 | 20.0 | 40.0 | 0.50 | 200 |" in md
+    # Over both, the ratio of the means: 25 against 27.5 (0.91).
+    assert "mean over the 2 runs: 25.0% against the joint's 27.5% (ratio 0.91)" in md
+    assert "| a/skillscrafter | +30.0 | +0.0 | – |" in md  # columns S1, S2, S13
+    assert "| b/skillscrafter | -10.0 | – | -30.0 |" in md
+    # Refused: another base, another epoch count, another set of skills, another UR5 data
+    # size, an evaluation of another adapter; a seed without a joint gives the command that
+    # makes it the run's way (parsed by the joint's own CLI).
+    cases = {"base": dict(base="cd" * 8), "epochs": dict(epochs=20),
+             "skills": dict(success={"S1": 0.2}), "ur5": dict(episodes={"S1": 100, "S13": 100}),
+             "stale": dict(stale=("S13",))}
+    for name, kw in cases.items():
+        _fake_joint(tmp_path / name, 1, **{"success": {"S1": 0.4, "S13": 0.4}, **kw})
+    with pytest.raises(ValueError, match="on base cdcdcdcdcdcdcdcd, .*not comparable"):
+        evaluate.joint_comparison([b], str(tmp_path / "base"))
+    with pytest.raises(ValueError, match=r"not trained as .*: epochs 20 \(run 10\)"):
+        evaluate.joint_comparison([b], str(tmp_path / "epochs"))
+    with pytest.raises(ValueError, match=r"skills S1 \(run S1 S13\)"):
+        evaluate.joint_comparison([b], str(tmp_path / "skills"))
+    with pytest.raises(ValueError, match=r"episodes S13 100 \(run 50\)"):
+        evaluate.joint_comparison([b], str(tmp_path / "ur5"))
+    with pytest.raises(FileNotFoundError, match="S13 has no evaluation of"):
+        evaluate.joint_comparison([b], str(tmp_path / "stale"))
+    with pytest.raises(FileNotFoundError, match="has no joint adapter") as err:
+        evaluate.joint_comparison([a], str(tmp_path / "epochs"))
+    argv = shlex.split(re.search(r"`python -m sc_jax.joint (.*)`", str(err.value))[1])
+    run_cfg, _ = train.load_run(a)
+    assert tyro.cli(joint.JointConfig, args=argv) == joint.config_for(
+        run_cfg.data, run_cfg.train, base="runs/base", seeds=(0,), skills=("S1", "S2"),
+        out=str(tmp_path / "epochs"))
+    # The command line: --joint beside --oracle, or an error; --joint needs --compare.
+    capsys.readouterr()
+    assert evaluate.main(["--compare", a, "--joint", str(jnt)]) == 0
+    assert "| a/skillscrafter | 0 | 2 | 30.0 | 15.0 | 2.00 | 200 |" in capsys.readouterr().out
+    assert evaluate.main(["--compare", a, "--joint", str(tmp_path / "epochs")]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and "has no joint adapter" in err
+    with pytest.raises(SystemExit):
+        evaluate.main([a, "--joint", str(jnt)])
