@@ -433,7 +433,7 @@ def joint_comparison(runs: list[str], joint: str) -> str:
             evals[s] = ev
         return ({s: e["joint"]["success"] for s, e in evals.items()},
                 _episodes_label(e["joint"]["n"] for e in evals.values()),
-                {stored.get("base"): jdir / "adapter"})
+                {stored.get("base") or "(none recorded)": jdir / "adapter"})
 
     return _bound_comparison(runs, joint, "multi-task joint", reference)
 
