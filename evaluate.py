@@ -417,6 +417,8 @@ def joint_comparison(runs: list[str], joint: str) -> str:
                 f"{jdir} has no joint adapter ({r} is of seed {seed}: {err}); make it as the "
                 f"run trains its stages: `{joint_lib.command(want)}`") from None
         bad = joint_lib.training_mismatch(want, stored)
+        if stored.get("record") is None:  # nothing to pair its evaluations with
+            bad.append(("training record", None, "(written by sc_jax.joint)"))
         if bad:
             raise ValueError(f"{jdir / 'adapter'} was not trained as {r} trains its stages: "
                              + ", ".join(f"{k} {got} (run {w})" for k, got, w in bad))
@@ -426,7 +428,8 @@ def joint_comparison(runs: list[str], joint: str) -> str:
                 ev = json.loads((jdir / s / "eval.json").read_text())
             except (OSError, ValueError):
                 ev = None
-            if ev is None or ev.get("config", {}).get("adapter") != stored.get("record"):
+            ev_cfg = ev.get("config") if isinstance(ev, dict) else None
+            if not isinstance(ev_cfg, dict) or ev_cfg.get("adapter") != stored["record"]:
                 raise FileNotFoundError(
                     f"{jdir / s} has no evaluation of {jdir / 'adapter'}; evaluate it: "
                     f"`{joint_lib.command(want)}`")

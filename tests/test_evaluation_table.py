@@ -229,10 +229,11 @@ def test_compare_against_the_oracle_of_each_runs_seed(tmp_path, capsys):
 
 
 def _fake_joint(root, seed, success, base="ab" * 8, episodes=None, epochs=10, ema=0.0,
-                rank=8, stale=()):
+                rank=8, stale=(), recorded=True):
     """A joint bound's cache as `sc_jax.joint` leaves it: the adapter's checkpoint (its
     config as `Joint.adapter_config` writes it) and one evaluation per skill of `success`;
-    `stale`: skills whose evaluation is of another adapter (another training record)."""
+    `stale`: skills whose evaluation is of another adapter (another training record);
+    `recorded=False`: an adapter config without its training record (nor its evaluations)."""
     import json
 
     import numpy as np
@@ -246,12 +247,14 @@ def _fake_joint(root, seed, success, base="ab" * 8, episodes=None, epochs=10, em
                                      for s, n in episodes.items()],
               "train": {"epochs": epochs, "lr": 1e-3, "batch_size": 32, "rank": rank,
                         "ema": ema, "shift": 0.0, "seed": seed}, "record": record}
+    if not recorded:
+        del config["record"]
     d = joint.seed_dir(root, seed)
     checkpoint.save(d / "adapter", {"adapters": {"w": np.zeros(2, np.float32)}},
                     kind=joint.KIND, config=config, overwrite=True)
     for s, p in success.items():
         (d / s).mkdir(parents=True, exist_ok=True)
-        rec = {**record, "samples": 7} if s in stale else record
+        rec = {**record, "samples": 7} if s in stale else record if recorded else None
         (d / s / "eval.json").write_text(json.dumps(
             {"config": {"base": base, "seed": seed, "adapter": rec},
              "joint": {"success": p, "n": 200}}))
@@ -288,7 +291,7 @@ def test_compare_against_the_joint_bound_of_each_runs_seed(tmp_path, capsys):
     # makes it the run's way (parsed by the joint's own CLI).
     cases = {"base": dict(base="cd" * 8), "epochs": dict(epochs=20),
              "skills": dict(success={"S1": 0.2}), "ur5": dict(episodes={"S1": 100, "S13": 100}),
-             "stale": dict(stale=("S13",))}
+             "stale": dict(stale=("S13",)), "unrecorded": dict(recorded=False)}
     for name, kw in cases.items():
         _fake_joint(tmp_path / name, 1, **{"success": {"S1": 0.4, "S13": 0.4}, **kw})
     with pytest.raises(ValueError, match="on base cdcdcdcdcdcdcdcd, .*not comparable"):
@@ -301,6 +304,9 @@ def test_compare_against_the_joint_bound_of_each_runs_seed(tmp_path, capsys):
         evaluate.joint_comparison([b], str(tmp_path / "ur5"))
     with pytest.raises(FileNotFoundError, match="S13 has no evaluation of"):
         evaluate.joint_comparison([b], str(tmp_path / "stale"))
+    # No training record: nothing to tell its evaluations by (both lack it), refused.
+    with pytest.raises(ValueError, match=r"training record None \(run \(written by"):
+        evaluate.joint_comparison([b], str(tmp_path / "unrecorded"))
     with pytest.raises(FileNotFoundError, match="has no joint adapter") as err:
         evaluate.joint_comparison([a], str(tmp_path / "epochs"))
     argv = shlex.split(re.search(r"`python -m sc_jax.joint (.*)`", str(err.value))[1])

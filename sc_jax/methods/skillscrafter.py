@@ -176,7 +176,9 @@ class SkillsCrafter:
         self.progress = progress  # per-epoch progress bars while learning
         self.base = base_params
         self.kb = knowledge.KnowledgeBase(knowledge.tree_hash(base_params), self.describe())
-        self._params_cache: tuple[int, dict] | None = None
+        # (knowledge-base size, agent params, …): subclasses may keep more beside them
+        # (SD-LoRA its raw stack's per-map norms).
+        self._params_cache: tuple | None = None
 
     def describe(self) -> dict:
         return {"method": self.name, "skillscrafter": dataclasses.asdict(self.cfg),
