@@ -40,6 +40,7 @@ from pathlib import Path
 
 from sc_jax import runtime
 from sc_jax.methods.ewc import EWCConfig
+from sc_jax.methods.olora import OLoRAConfig
 from sc_jax.methods.skillscrafter import SkillsCrafterConfig
 from sc_jax.policy import PRESETS as POLICY_PRESETS
 from sc_jax.pretrain import PRESETS as PRETRAIN_PRESETS
@@ -79,6 +80,7 @@ class RunConfig:
     skillscrafter: SkillsCrafterConfig = field(default_factory=SkillsCrafterConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     ewc: EWCConfig = field(default_factory=EWCConfig)  # `--methods ewc`'s λ and γ
+    olora: OLoRAConfig = field(default_factory=OLoRAConfig)  # `--methods olora`'s λ1
     episodes: int = 200  # evaluation episodes per skill (SR_gt, open world, final ASR)
     open_world_every: int = 1  # stages between S17/S18 evaluations (their SR_gt is the best)
     success_matrix: bool = False  # evaluate every learned skill after every stage
@@ -156,6 +158,7 @@ def config_from_dict(d: dict) -> RunConfig:
         "data": DataConfig(**d["data"]), "pretrain": PretrainConfig(**pre),
         "skillscrafter": SkillsCrafterConfig(**d["skillscrafter"]),
         "train": TrainConfig(**d["train"]), "ewc": EWCConfig(**d.get("ewc", {})),
+        "olora": OLoRAConfig(**d.get("olora", {})),
         "eval_skills": tuple(d.get("eval_skills", ()))})
 
 
@@ -172,7 +175,8 @@ def load_run(run: str | Path) -> tuple[RunConfig, dict]:
 # Fields added to the configuration after runs were made, with their defaults: at the default
 # a field stays out of the stream hash, so those runs hash (and `--resume`) as they did.
 LATER_FIELDS = {("data", "action_noise"): 0.0, ("train", "ema"): 0.0, ("train", "shift"): 0.0,
-                ("ewc", "lam"): EWCConfig.lam, ("ewc", "gamma"): EWCConfig.gamma}
+                ("ewc", "lam"): EWCConfig.lam, ("ewc", "gamma"): EWCConfig.gamma,
+                ("olora", "lam1"): OLoRAConfig.lam1}
 
 
 def hashed_config(d: dict) -> dict:
@@ -428,6 +432,9 @@ def make_method(name: str, cfg: RunConfig, params, pc, encoder):
     cls = {"skillscrafter": SkillsCrafter, "seqft": SeqFT, "lwf": LwF, "olora": OLoRA,
            "ewc": EWC, "sdlora": SDLoRA}[name]
     # O-LoRA + SkSA and SD-LoRA + SkSA too: SkillsCrafter's routing options
+    if cls is OLoRA:
+        return cls(cfg.skillscrafter, pc, params, cfg.train, encoder, progress=cfg.progress,
+                   olora=cfg.olora)
     if issubclass(cls, SkillsCrafter):
         return cls(cfg.skillscrafter, pc, params, cfg.train, encoder, progress=cfg.progress)
     if cls is EWC:

@@ -341,6 +341,14 @@ def test_demonstrations_are_reused_only_if_made_as_configured():
     assert train_mod.stream_hash(noisy) != train_mod.stream_hash(demo)
     assert train_mod.config_changes(train_mod.config_dict(demo), train_mod.config_dict(noisy)) \
         == ["data.action_noise 0.0 → 0.2"]
+    # So does O-LoRA's λ1 (a section added later: at its default the hashes above hold).
+    from sc_jax.methods.olora import OLoRAConfig
+
+    weak = dataclasses.replace(demo, olora=OLoRAConfig(lam1=0.05))
+    assert train_mod.stream_hash(weak) != train_mod.stream_hash(demo)
+    assert train_mod.config_changes(train_mod.config_dict(demo), train_mod.config_dict(weak)) \
+        == ["olora.lam1 0.5 → 0.05"]
+    assert "olora" not in train_mod.hashed_config(train_mod.config_dict(demo))
 
 
 def test_a_methods_stage_keys_do_not_depend_on_the_other_methods_run():
@@ -773,7 +781,7 @@ def test_olora_trains_fresh_orthogonal_adapters_and_routes_top_1(two_stage_data,
     λ1 times the penalty."""
     from sc_jax import orthogonal
     from sc_jax.methods import OLoRA
-    from sc_jax.methods.olora import LAMBDA_1, olora_loss
+    from sc_jax.methods.olora import LAMBDA_1, OLoRAConfig, olora_loss
 
     cfg, params, data = two_stage_data
     pc = cfg.pretrain.policy
@@ -798,10 +806,25 @@ def test_olora_trains_fresh_orthogonal_adapters_and_routes_top_1(two_stage_data,
     nll, _ = training.bc_loss(pc)(trainable["adapters"], params, batch, key)
     assert float(m["olora"]) > 0
     np.testing.assert_allclose(float(loss), float(nll) + LAMBDA_1 * float(m["olora"]), rtol=1e-5)
+    loss_5, _ = olora_loss(pc, 0.05)(trainable, frozen, batch, key)
+    np.testing.assert_allclose(float(loss_5), float(nll) + 0.05 * float(m["olora"]), rtol=1e-5)
 
     meta = olora.learn(1, data["S1"], key)
     plain.learn(1, data["S1"], key)
     assert "olora" in meta["train"]
+    # `--olora.lam1 0`: the penalty weighs nothing and O-LoRA trains as the plain method does.
+    free = train_mod.make_method(
+        "olora", dataclasses.replace(cfg, train=tc, olora=OLoRAConfig(lam1=0.0)), params, pc,
+        encoder)
+    assert free.describe()["lambda_1"] == 0.0 and olora.describe()["lambda_1"] == LAMBDA_1
+    free.learn(0, data["S13"], jax.random.key(11))
+    free.learn(1, data["S1"], key)
+    for a, b in zip(jax.tree.leaves(free.kb.entries[1].adapters),
+                    jax.tree.leaves(plain.kb.entries[1].adapters), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="lam1"):
+            OLoRAConfig(lam1=bad)
 
     def overlap(m) -> float:
         prev = jax.tree.map(lambda x: x[None], m.kb.entries[0].adapters)

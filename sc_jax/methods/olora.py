@@ -11,8 +11,8 @@ instruction picks one adapter, SkSA's top-1 (SPEC §3's similarity over the lear
 subspaces, with SkillsCrafter's routing embedding): O-LoRA itself has no task-id-free
 inference, and the paper pairs it with SkSA. In SkillsCrafter's terms this is the method with
 `no_ina`, `no_ggm`, `top` and no SOT, its B-penalty replaced by O-LoRA's A-penalty; the routing
-options of `SkillsCrafterConfig` (`embed`, `subspace_mode`, …) apply. λ1 is SPEC's and not on
-the command line.
+options of `SkillsCrafterConfig` (`embed`, `subspace_mode`, …) apply. λ1 is SPEC's 0.5 by
+default (`OLoRAConfig`; `train.py --olora.lam1`).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import functools
 from typing import Any
 
 import jax.numpy as jnp
+import numpy as np
 
 from sc_jax import orthogonal, training
 from sc_jax import policy as policy_lib
@@ -29,6 +30,20 @@ from sc_jax.methods.skillscrafter import SkillsCrafter, SkillsCrafterConfig
 from sc_jax.text import TextEncoder
 
 LAMBDA_1 = 0.5  # λ1 of SPEC §8
+
+
+@dataclasses.dataclass(frozen=True)
+class OLoRAConfig:
+    """O-LoRA's penalty weight λ1 (SPEC §8: 0.5). At 0.5 on the `demo` stream (seed 0) the
+    penalty, summed over this policy's 25 adapted maps and every earlier skill, holds the
+    training NLL from S9 on 0.3–0.7 nats above SkillsCrafter's and the skills from S8 on are
+    hardly learned (`reports/demo_e20_baselines_2026-12-25.md`); `--olora.lam1` varies it."""
+
+    lam1: float = LAMBDA_1
+
+    def __post_init__(self):
+        if not (np.isfinite(self.lam1) and self.lam1 >= 0):
+            raise ValueError(f"OLoRAConfig.lam1 must be a finite λ1 ≥ 0, got {self.lam1}")
 
 
 def olora_loss(pc: policy_lib.PolicyConfig, lam: float = LAMBDA_1,
@@ -53,17 +68,19 @@ class OLoRA(SkillsCrafter):
     name = "olora"
 
     def __init__(self, cfg: SkillsCrafterConfig, pc: policy_lib.PolicyConfig, base_params: Any,
-                 train: training.TrainConfig, encoder: TextEncoder, *, progress: bool = True):
+                 train: training.TrainConfig, encoder: TextEncoder, *, progress: bool = True,
+                 olora: OLoRAConfig | None = None):
         cfg = dataclasses.replace(cfg, no_ina=True, no_ggm=True, top=True, no_sot=True)
+        self.olora = olora or OLoRAConfig()  # before describe(), which the base class calls
         super().__init__(cfg, pc, base_params, train, encoder, progress=progress)
 
     def describe(self) -> dict:
-        return {**super().describe(), "lambda_1": LAMBDA_1}
+        return {**super().describe(), "lambda_1": self.olora.lam1}
 
     def epoch_fn(self):
-        return _olora_epoch_fn(self.pc, self.train_cfg)
+        return _olora_epoch_fn(self.pc, self.train_cfg, self.olora.lam1)
 
 
 @functools.lru_cache(maxsize=8)
-def _olora_epoch_fn(pc: policy_lib.PolicyConfig, train: training.TrainConfig):
-    return training.stage_epoch(olora_loss(pc, trace_weight=train.trace_weight), train)
+def _olora_epoch_fn(pc: policy_lib.PolicyConfig, train: training.TrainConfig, lam1: float):
+    return training.stage_epoch(olora_loss(pc, lam1, trace_weight=train.trace_weight), train)
