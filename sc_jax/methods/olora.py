@@ -37,7 +37,8 @@ class OLoRAConfig:
     """O-LoRA's penalty weight λ1 (SPEC §8: 0.5). At 0.5 on the `demo` stream (seed 0) the
     penalty, summed over this policy's 25 adapted maps and every earlier skill, holds the
     training NLL from S9 on 0.3–0.7 nats above SkillsCrafter's and the skills from S8 on are
-    hardly learned (`reports/demo_e20_baselines_2026-12-25.md`); `--olora.lam1` varies it."""
+    hardly learned; mean ASR S1–S16 12.2% at 0.5, 14.8% at 0.05, 19.3% at 0.005 (FR 0.0% at
+    each; SkillsCrafter 32.3%; `reports/demo_e20_baselines_2026-12-25.md`). `--olora.lam1`."""
 
     lam1: float = LAMBDA_1
 
