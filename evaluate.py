@@ -331,19 +331,20 @@ def _bound_comparison(runs: list[str], where: str, what: str, reference) -> str:
             diffs.append((label, {s: ps[s]["asr"] - ref[s] for s in stream}))
             by_method.setdefault(name, []).append((asr, ora))
             skills_all += [s for s in stream if s not in skills_all]
+    short = what.split()[-1]  # "oracle", "joint"
     lines = [f"### Against the {what} (`{where}`, each run's seed)", "",
-             f"| Run / method | seed | skills | mean ASR | {what.split()[-1]} mean | ratio "
-             f"| {what.split()[-1]} episodes |",
+             f"| Run / method | seed | skills | mean ASR | {short} mean | ratio "
+             f"| {short} episodes |",
              "|---|---|---|---|---|---|---|", *rows]
     for name, pairs in by_method.items():
         if len(pairs) > 1:
             a = sum(p[0] for p in pairs) / len(pairs)
             o = sum(p[1] for p in pairs) / len(pairs)
             lines += ["", f"- {name}, mean over the {len(pairs)} runs: {100 * a:.1f}% against the "
-                      f"{what.split()[-1]}'s {100 * o:.1f}% (ratio {ratio(a, o)})"]
+                      f"{short}'s {100 * o:.1f}% (ratio {ratio(a, o)})"]
     if unchecked:
         lines += ["", f"- base not checked (no readable knowledge base): {', '.join(unchecked)}"]
-    lines += ["", f"ASR − {what.split()[-1]}, points per skill:", "",
+    lines += ["", f"ASR − {short}, points per skill:", "",
               "| Run / method | " + " | ".join(skills_all) + " |",
               "|---|" + "---|" * len(skills_all)]
     for label, d in diffs:

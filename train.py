@@ -323,6 +323,7 @@ def ensure_demos(cfg: RunConfig, log: Log) -> dict:
 
 # What `--methods` can name; append only (`stage_key` folds in the place).
 METHODS = ("skillscrafter", "seqft", "lwf", "olora", "ewc", "sdlora")
+METHOD_SECTIONS = ("ewc", "olora")  # methods whose constants are a `RunConfig` section
 
 
 def prepare_inputs(preset: str, skills) -> tuple[RunConfig, dict]:
@@ -431,15 +432,13 @@ def make_method(name: str, cfg: RunConfig, params, pc, encoder):
         raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
     cls = {"skillscrafter": SkillsCrafter, "seqft": SeqFT, "lwf": LwF, "olora": OLoRA,
            "ewc": EWC, "sdlora": SDLoRA}[name]
+    # A method with a `RunConfig` section of its own (`--ewc.…`, `--olora.…`) gets it by name.
+    own = {name: getattr(cfg, name)} if name in METHOD_SECTIONS else {}
     # O-LoRA + SkSA and SD-LoRA + SkSA too: SkillsCrafter's routing options
-    if cls is OLoRA:
-        return cls(cfg.skillscrafter, pc, params, cfg.train, encoder, progress=cfg.progress,
-                   olora=cfg.olora)
     if issubclass(cls, SkillsCrafter):
-        return cls(cfg.skillscrafter, pc, params, cfg.train, encoder, progress=cfg.progress)
-    if cls is EWC:
-        return cls(pc, params, cfg.train, encoder, progress=cfg.progress, ewc=cfg.ewc)
-    return cls(pc, params, cfg.train, encoder, progress=cfg.progress)
+        return cls(cfg.skillscrafter, pc, params, cfg.train, encoder, progress=cfg.progress,
+                   **own)
+    return cls(pc, params, cfg.train, encoder, progress=cfg.progress, **own)
 
 
 def stage_key(cfg: RunConfig, method: str, t: int):

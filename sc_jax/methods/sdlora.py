@@ -126,19 +126,20 @@ class SDLoRA(SkillsCrafter):
         self._params_cache = None
         return meta
 
-    def _stack(self) -> tuple[Any, Any]:
-        """`(directions(), map_norms of the raw stack)`, made once per knowledge-base size (the
-        knowledge base only grows, and `learn` / `load` reset the cache)."""
+    def _stack(self) -> tuple[int, dict, Any]:
+        """`(knowledge-base size, agent params, map_norms of the raw stack)`, the params'
+        adapters being `directions()`: made once per knowledge-base size (the knowledge base
+        only grows, and `learn` / `load` reset the cache)."""
         if self._params_cache is None or self._params_cache[0] != len(self.kb):
             raw = base.pad_stack([e.adapters for e in self.kb.entries], self.cfg.t_max,
                                  base.zero_adapters(self.pc))
             params = {"base": self.base, "adapters": normalised(raw), "gates": None}
             self._params_cache = (len(self.kb), params, map_norms(raw))
-        return self._params_cache[1]["adapters"], self._params_cache[2]
+        return self._params_cache
 
     def directions(self) -> Any:
         """The learned skills' normalised directions, stacked and zero-padded to T_max."""
-        return self._stack()[0]
+        return self._stack()[1]["adapters"]
 
     def alphas(self) -> np.ndarray:
         """`[T_max, T_max]`: row k the α^{(k)} of skill k's model (zeros past k and for the
@@ -149,14 +150,13 @@ class SDLoRA(SkillsCrafter):
         return out
 
     def agent_params(self) -> dict:
-        self._stack()
-        return self._params_cache[1]
+        return self._stack()[1]
 
     def model_weights(self, skills: np.ndarray) -> Any:
         """Per-map mixture weights over `directions()` of skill `skills [N]`'s model: a tree
         like the adapters with leaves `[N, T_max]` (see the module docstring)."""
         t_max = self.cfg.t_max
-        norms = self._stack()[1]
+        norms = self._stack()[2]
         alphas = self.alphas()[skills]  # [N, T]
         own = np.arange(t_max)[None, :] == np.asarray(skills)[:, None]  # [N, T]
 
