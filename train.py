@@ -322,7 +322,8 @@ def ensure_demos(cfg: RunConfig, log: Log) -> dict:
 
 
 # What `--methods` can name; append only (`stage_key` folds in the place).
-METHODS = ("skillscrafter", "seqft", "lwf", "olora", "ewc", "sdlora")
+METHODS = ("skillscrafter", "seqft", "lwf", "olora", "ewc", "sdlora",
+           "dense_mole", "sparse_mole", "mola", "hydralora")
 METHOD_SECTIONS = ("ewc", "olora")  # methods whose constants are a `RunConfig` section
 
 
@@ -426,10 +427,12 @@ def demo_oracle(skills, **overrides):
 
 
 def make_method(name: str, cfg: RunConfig, params, pc, encoder):
-    from sc_jax.methods import EWC, LwF, OLoRA, SDLoRA, SeqFT, SkillsCrafter
+    from sc_jax.methods import EWC, LwF, MoLE, OLoRA, SDLoRA, SeqFT, SkillsCrafter, mole
 
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
+    if name in mole.VARIANTS:  # SPEC §8's mixtures of LoRA experts: Seq-FT's, routed adapters
+        return MoLE(pc, params, cfg.train, encoder, variant=name, progress=cfg.progress)
     cls = {"skillscrafter": SkillsCrafter, "seqft": SeqFT, "lwf": LwF, "olora": OLoRA,
            "ewc": EWC, "sdlora": SDLoRA}[name]
     # A method with a `RunConfig` section of its own (`--ewc.…`, `--olora.…`) gets it by name.

@@ -42,9 +42,65 @@ class Mixture:
     weights: jax.Array
 
 
+@struct.dataclass
+class Routed:
+    """LoRA experts mixed token by token by a router (SPEC §8's MoLE family and HydraLoRA).
+
+    `ΔW x = Σ_i g_i(x) B_i A_i x` with `g = softmax(x W_r)` (no bias) over the N experts, or,
+    with `top_k = k > 0`, the k largest of those probabilities renormalised to sum 1 (the
+    others 0; Sparse MoLE, MoLA). `A: [N, r, in]` gives each expert its own A; `A: [r, in]` is
+    one A shared by all (HydraLoRA: `Σ_i g_i B_i A x`). `B: [N, out, r]`, `router: [in, N]`.
+    The experts are computed densely and the top-k only zeroes weights: at this policy's size
+    the gathers of a sparse dispatch would cost more than the matmuls they save.
+    """
+
+    A: jax.Array
+    B: jax.Array
+    router: jax.Array
+    top_k: int = struct.field(pytree_node=False, default=0)
+
+    @property
+    def experts(self) -> int:
+        return self.B.shape[-3]
+
+    @property
+    def shared_a(self) -> bool:
+        return self.A.ndim == 2
+
+
 def is_lora(x: Any) -> bool:
     """`is_leaf` predicate for tree maps that should stop at adapters."""
-    return isinstance(x, LoRA | Mixture)
+    return isinstance(x, LoRA | Mixture | Routed)
+
+
+def init_routed(key: jax.Array, in_dim: int, out_dim: int, rank: int, experts: int,
+                top_k: int = 0, shared_a: bool = False, dtype: Any = jnp.float32) -> Routed:
+    """Fresh routed adapter: every A Kaiming-uniform as `init_lora`'s, every B zero (so it
+    starts as the base model), the router `W_r ~ N(0, 1/in)` (LeCun normal: on the
+    layer-normalised inputs its logits have unit scale, so the tokens start spread over the
+    experts; a zero router would tie every probability and top-k would train the first k only).
+    """
+    if experts < 1 or not 0 <= top_k <= experts:
+        raise ValueError(f"experts {experts}, top_k {top_k}: need experts ≥ 1 and "
+                         "0 ≤ top_k ≤ experts (0: dense)")
+    k_a, k_r = jax.random.split(key)
+    bound = 1.0 / math.sqrt(in_dim)
+    a_shape = (rank, in_dim) if shared_a else (experts, rank, in_dim)
+    a = jax.random.uniform(k_a, a_shape, dtype, minval=-bound, maxval=bound)
+    router = jax.random.normal(k_r, (in_dim, experts), dtype) / math.sqrt(in_dim)
+    return Routed(A=a, B=jnp.zeros((experts, out_dim, rank), dtype), router=router,
+                  top_k=top_k)
+
+
+def route(x: jax.Array, router: jax.Array, top_k: int = 0) -> jax.Array:
+    """Router weights `[..., N]` of inputs `x: [..., in]` (see `Routed`)."""
+    p = jax.nn.softmax(x @ router, axis=-1)
+    n = p.shape[-1]
+    if not top_k or top_k >= n:
+        return p
+    vals, idx = jax.lax.top_k(p, top_k)  # exactly k (a tie goes to the lower index)
+    vals = vals / jnp.sum(vals, axis=-1, keepdims=True)
+    return jnp.einsum("...k,...kn->...n", vals, jax.nn.one_hot(idx, n, dtype=p.dtype))
 
 
 def default_scale(alpha: float = 16.0, rank: int = 8) -> float:
@@ -89,9 +145,10 @@ def apply(
     Args:
       x: `[..., in]` inputs.
       kernel: `[in, out]` frozen weight (Flax layout).
-      lora: adapter with `A: [r, in]`, `B: [out, r]` (any rank, e.g. the aggregated `T·r`), or a
+      lora: adapter with `A: [r, in]`, `B: [out, r]` (any rank, e.g. the aggregated `T·r`), a
         `Mixture` of T stacked adapters and weights (Eq. 12, same result as
-        `apply(x, kernel, aggregate(stacked, weights), ...)`).
+        `apply(x, kernel, aggregate(stacked, weights), ...)`), or a `Routed` mixture of
+        experts weighted per input row.
       scale: `s = α / r`.
       gate: a scalar, or an array whose shape is a prefix of `x.shape[:-1]` (for instance a
         per-sample gate `[batch]` for `x: [batch, tokens, in]`).
@@ -106,6 +163,15 @@ def apply(
         chex.assert_equal((a.shape[-1], b.shape[-2]), kernel.shape)
         h = jnp.einsum("...i,tri->...tr", x, a) * w.astype(x.dtype)[:, None]
         low = jnp.einsum("...tr,tor->...o", h, b)
+    elif isinstance(lora, Routed):
+        chex.assert_equal((lora.A.shape[-1], lora.B.shape[-2]), kernel.shape)
+        chex.assert_shape(lora.router, (kernel.shape[0], lora.experts))
+        g = route(x, lora.router, lora.top_k)  # [..., N]
+        if lora.shared_a:
+            h = g[..., :, None] * (x @ lora.A.T)[..., None, :]  # [..., N, r]
+        else:
+            h = g[..., :, None] * jnp.einsum("...i,nri->...nr", x, lora.A)
+        low = jnp.einsum("...nr,nor->...o", h, lora.B)
     else:
         chex.assert_equal(lora.A.shape[-1], kernel.shape[0])
         chex.assert_equal(lora.B.shape[-2], kernel.shape[1])

@@ -5,17 +5,20 @@
 - `lwf` — LwF-LoRA, Seq-FT distilled from its own adapter after the previous skill (SPEC §8);
 - `olora` — O-LoRA + SkSA, a fresh adapter per skill with O-LoRA's A-penalty, top-1 SkSA (§8);
 - `ewc` — EWC-LoRA, Seq-FT with online EWC's Fisher-weighted pull to the last adapter (§8);
-- `sdlora` — SD-LoRA + SkSA, earlier skills' normalised directions with learned magnitudes (§8).
+- `sdlora` — SD-LoRA + SkSA, earlier skills' normalised directions with learned magnitudes (§8);
+- `dense_mole`, `sparse_mole`, `mola`, `hydralora` (`mole`) — Seq-FT over a mixture of LoRA
+  experts routed token by token (§8).
 Another baseline of SPEC §8 is one more module implementing `base.ContinualMethod`.
 """
 
 from sc_jax.methods.base import ContinualMethod, StageData, evaluate, stage_data
 from sc_jax.methods.ewc import EWC, EWCConfig
 from sc_jax.methods.lwf import LwF
+from sc_jax.methods.mole import MoLE
 from sc_jax.methods.olora import OLoRA
 from sc_jax.methods.sdlora import SDLoRA
 from sc_jax.methods.seqft import SeqFT
 from sc_jax.methods.skillscrafter import SkillsCrafter, SkillsCrafterConfig
 
-__all__ = ["EWC", "ContinualMethod", "EWCConfig", "LwF", "OLoRA", "SDLoRA", "SeqFT",
+__all__ = ["EWC", "ContinualMethod", "EWCConfig", "LwF", "MoLE", "OLoRA", "SDLoRA", "SeqFT",
            "SkillsCrafter", "SkillsCrafterConfig", "StageData", "evaluate", "stage_data"]

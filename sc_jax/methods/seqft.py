@@ -40,6 +40,10 @@ class SeqFT:
         return {"method": self.name, "policy": dataclasses.asdict(self.pc),
                 "train": dataclasses.asdict(self.train_cfg)}
 
+    def fresh_adapters(self, key: jax.Array) -> Any:
+        """The adapter tree skill 1 starts from (and the structure snapshots load into)."""
+        return policy_lib.init_adapters(key, self.pc)
+
     @property
     def adapters(self) -> Any:
         return self.kb.entries[-1].adapters if len(self.kb) else None
@@ -50,7 +54,7 @@ class SeqFT:
         k_init, k_train = jax.random.split(key)
         adapters = self.adapters
         if adapters is None:
-            adapters = policy_lib.init_adapters(k_init, self.pc)
+            adapters = self.fresh_adapters(k_init)
         else:  # a fresh copy: training donates its state, the stored snapshot must survive
             adapters = jax.tree.map(jnp.copy, adapters)
         opt = training.make_optimizer(self.train_cfg)
@@ -97,7 +101,7 @@ class SeqFT:
 
     def load(self, directory: str | Path) -> None:
         self.kb = knowledge.KnowledgeBase.load(
-            directory, policy_lib.init_adapters(jax.random.key(0), self.pc),
+            directory, self.fresh_adapters(jax.random.key(0)),
             base.constant_gates(self.pc), base_hash=knowledge.tree_hash(self.base),
             state_template=self.state_template())
 
