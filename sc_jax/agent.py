@@ -57,6 +57,8 @@ def resolve(params: dict, context: dict) -> tuple[Any, policy_lib.Gates]:
         adapters = lora_lib.mixture_tree(adapters, context["weights"])
     if "skill" in context and gates is not None:
         gates = jax.tree.map(lambda x: x[context["skill"]], gates)
+    if "skill" in context and adapters is not None:  # per-skill routers (`methods.branchlora`)
+        adapters = lora_lib.select_router(adapters, context["skill"])
     return adapters, gates
 
 

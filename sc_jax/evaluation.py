@@ -42,9 +42,10 @@ def skill_record(res, ctx: dict, seconds: float, compile_clock: dict) -> dict:
     return {"success": k / episodes, "successes": k, "episodes": episodes,
             "ci95": [lo, hi], "nan": float(res.nan.mean()),
             "mean_length": float(res.length.mean()),
-            # Routing methods only (Seq-FT's one adapter has no weights).
-            "weights_mean": (np.asarray(ctx["weights"]).mean(0).tolist()
-                             if "weights" in ctx else None),
+            # Routing methods only (Seq-FT's one adapter has no weights); "routing_weights": a
+            # method's routing that the agent does not read as a mixture (BranchLoRA's).
+            "weights_mean": next((np.asarray(ctx[k]).mean(0).tolist()
+                                  for k in ("weights", "routing_weights") if k in ctx), None),
             "top_skill": np.asarray(ctx["skill"]).tolist() if "skill" in ctx else None,
             "seconds": round(seconds, 2), "compile": compile_clock}
 

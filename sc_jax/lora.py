@@ -103,6 +103,17 @@ def route(x: jax.Array, router: jax.Array, top_k: int = 0) -> jax.Array:
     return jnp.einsum("...k,...kn->...n", vals, jax.nn.one_hot(idx, n, dtype=p.dtype))
 
 
+def select_router(tree: Any, skill: jax.Array) -> Any:
+    """Every `Routed` map of `tree` with per-skill routers `router: [T, in, N]` acting with
+    router `skill` (BranchLoRA's task selector); every other adapter as it is."""
+    def one(l):
+        if isinstance(l, Routed) and l.router.ndim == 3:
+            return l.replace(router=l.router[skill])
+        return l
+
+    return jax.tree.map(one, tree, is_leaf=is_lora)
+
+
 def default_scale(alpha: float = 16.0, rank: int = 8) -> float:
     """LoRA scale `s = α / r` (SPEC §2: α = 16, r = 8 → s = 2)."""
     return alpha / rank

@@ -119,28 +119,37 @@ def test_toy_stream_runs_end_to_end(toy):
         train_mod.load_run(run / "missing")
 
 
-def test_a_mixture_of_lora_experts_runs_the_stream_and_its_closed_loop(toy):
-    """HydraLoRA (`sc_jax.methods.mole`) through train.py on the toy run's base and
-    demonstrations: routed adapters in training, in the MJX rollouts of SR_gt and the final
-    evaluation, and in the knowledge base (its arithmetic: tests/test_mole.py)."""
+def test_mixtures_of_lora_experts_run_the_stream_and_its_closed_loop(toy):
+    """HydraLoRA (`methods.mole`) and BranchLoRA (`methods.branchlora`) through train.py on the
+    toy run's base and demonstrations: routed adapters (BranchLoRA's router picked per episode
+    by its task selector) in training, in the MJX rollouts of SR_gt and the final evaluation,
+    and in the knowledge base (their arithmetic: tests/test_mole.py, tests/test_branchlora.py)."""
     cfg, root = toy
-    sub = dataclasses.replace(cfg, run=str(root / "mole"), methods=("hydralora",),
+    sub = dataclasses.replace(cfg, run=str(root / "mole"), methods=("hydralora", "branchlora"),
                               success_matrix=False)
     assert train_mod.train(sub) == 0
     run = Path(sub.run)
-    stages = json.loads((run / "progress.json").read_text())["methods"]["hydralora"]["stages"]
-    assert [s["skill"] for s in stages] == list(STREAM)
-    assert all(np.isfinite(s["train"]["nll"]) and 0.0 <= s["sr_gt"] <= 1.0 for s in stages)
+    progress = json.loads((run / "progress.json").read_text())
+    results = json.loads((run / "results.json").read_text())
+    for name in sub.methods:
+        stages = progress["methods"][name]["stages"]
+        assert [s["skill"] for s in stages] == list(STREAM)
+        assert all(np.isfinite(s["train"]["nll"]) and 0.0 <= s["sr_gt"] <= 1.0 for s in stages)
+        kb = run / name / "kb"
+        assert knowledge.versions(kb) == [s["kb_version"] for s in stages]
+        assert set(results[name]["final"]) == set(STREAM)
+        # The final evaluation of the last skill is its last stage's SR_gt (one measurement)
+        final = results[name]["final"][STREAM[-1]]
+        assert final["from_stage"] == len(STREAM) - 1
+        assert final["successes"] == round(stages[-1]["sr_gt"] * sub.episodes)
     kb = run / "hydralora" / "kb"
-    assert knowledge.versions(kb) == [s["kb_version"] for s in stages]
     manifest = json.loads((kb / knowledge.versions(kb)[-1] / "manifest.json").read_text())
     assert manifest["config"]["mole"] == {"experts": [16, 16], "top_k": 0, "shared_a": True}
-    results = json.loads((run / "results.json").read_text())
-    assert set(results["hydralora"]["final"]) == set(STREAM)
-    # The final evaluation of the last skill is its last stage's SR_gt (the same measurement)
-    final = results["hydralora"]["final"][STREAM[-1]]
-    assert final["from_stage"] == len(STREAM) - 1
-    assert final["successes"] == round(stages[-1]["sr_gt"] * sub.episodes)
+    # Two skills of two robots: each episode's instruction selects its own skill's router
+    for t, s in enumerate(STREAM):
+        assert results["branchlora"]["final"][s]["top_skill"] == [t] * sub.episodes
+        assert results["branchlora"]["final"][s]["weights_mean"][:2] == [t == 0, t == 1]
+    assert results["branchlora"]["routing_accuracy"] == 1.0
 
 
 def test_the_final_evaluation_reuses_the_last_stage_which_is_the_same_measurement(toy):
