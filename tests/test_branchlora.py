@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_sdlora import _stage_data
+from test_sdlora import tiny_stage_setup
 
 import train as train_mod
 from sc_jax import agent, training
@@ -16,7 +16,6 @@ from sc_jax import lora as lora_lib
 from sc_jax import policy as policy_lib
 from sc_jax.methods import BranchLoRA, base
 from sc_jax.methods import branchlora as bl
-from sc_jax.text import TextEncoder
 from tasks import obs as obs_lib
 
 SKILLS = ("S13", "S1")
@@ -28,11 +27,7 @@ def _routed(tree):
 
 @pytest.fixture(scope="module")
 def setup():
-    pc = policy_lib.PRESETS["tiny"]
-    params = policy_lib.init_params(jax.random.key(7), pc)
-    encoder = TextEncoder()
-    data = {s: _stage_data(s, encoder, pc, seed=i) for i, s in enumerate(SKILLS)}
-    tc = dataclasses.replace(train_mod.TrainConfig(), lr=3e-3, epochs=3, batch_size=32)
+    pc, params, encoder, data, tc = tiny_stage_setup(SKILLS)
     cfg = dataclasses.replace(train_mod.presets()["tiny"][1], train=tc, progress=False)
     m = train_mod.make_method("branchlora", cfg, params, pc, encoder)
     init = [jax.tree.map(np.asarray, l) for l in _routed(m.fresh_adapters(

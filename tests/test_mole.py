@@ -10,14 +10,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_sdlora import _stage_data
+from test_sdlora import tiny_stage_setup
 
 import train as train_mod
 from sc_jax import knowledge, training
 from sc_jax import lora as lora_lib
 from sc_jax import policy as policy_lib
 from sc_jax.methods import MoLE, mole
-from sc_jax.text import TextEncoder
 from tasks import obs as obs_lib
 
 
@@ -136,11 +135,7 @@ def test_identical_experts_act_as_their_one_lora_in_the_policy():
 
 @pytest.fixture(scope="module")
 def learned():
-    pc = policy_lib.PRESETS["tiny"]
-    params = policy_lib.init_params(jax.random.key(7), pc)
-    encoder = TextEncoder()
-    data = {s: _stage_data(s, encoder, pc, seed=i) for i, s in enumerate(("S13", "S1"))}
-    tc = dataclasses.replace(train_mod.TrainConfig(), lr=3e-3, epochs=3, batch_size=32)
+    pc, params, encoder, data, tc = tiny_stage_setup(("S13", "S1"))
     cfg = dataclasses.replace(train_mod.presets()["tiny"][1], train=tc, progress=False)
     m = train_mod.make_method("sparse_mole", cfg, params, pc, encoder)
     first = m.learn(0, data["S13"], train_mod.stage_key(cfg, "sparse_mole", 0))

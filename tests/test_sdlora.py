@@ -52,13 +52,21 @@ def _stage_data(skill: str, encoder, pc, rows: int = 96, seed: int = 0) -> base.
                           phrasings, {}, 8)
 
 
-@pytest.fixture(scope="module")
-def setup():
+def tiny_stage_setup(skills=SKILLS):
+    """The tiny random base, the encoder, synthetic stage data of `skills` and a short
+    training config: what the method tests (this file's, test_mole's, test_branchlora's)
+    learn two stages with."""
     pc = policy_lib.PRESETS["tiny"]
     params = policy_lib.init_params(jax.random.key(7), pc)
     encoder = TextEncoder()
-    data = {s: _stage_data(s, encoder, pc, seed=i) for i, s in enumerate(SKILLS)}
+    data = {s: _stage_data(s, encoder, pc, seed=i) for i, s in enumerate(skills)}
     tc = dataclasses.replace(train_mod.TrainConfig(), lr=3e-3, epochs=3, batch_size=32)
+    return pc, params, encoder, data, tc
+
+
+@pytest.fixture(scope="module")
+def setup():
+    pc, params, encoder, data, tc = tiny_stage_setup()
     m = SDLoRA(SkillsCrafterConfig(), pc, params, tc, encoder, progress=False)
     first = m.learn(0, data["S13"], jax.random.key(1))
     entry0 = jax.tree.map(np.asarray, m.kb.entries[0].adapters)
