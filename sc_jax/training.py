@@ -364,9 +364,29 @@ def make_optimizer(train) -> optax.GradientTransformation:
 def stage_epoch(loss_fn: LossFn, train: TrainConfig):
     """A continual method's compiled stage epoch: `make_train_epoch` of `loss_fn` on scenes
     shifted by `train.shift` (`shifted_loss`) with the configured optimiser
-    (`make_optimizer`), batch size and host sharding (`train.shard`)."""
-    return make_train_epoch(shifted_loss(loss_fn, train.shift), make_optimizer(train),
-                            train.batch_size, mesh=host_mesh() if train.shard else None)
+    (`make_optimizer`), batch size and host sharding (`train.shard`; without it the epoch
+    runs on one device, `on_one_device`)."""
+    epoch = make_train_epoch(shifted_loss(loss_fn, train.shift), make_optimizer(train),
+                             train.batch_size, mesh=host_mesh() if train.shard else None)
+    return epoch if train.shard else on_one_device(epoch)
+
+
+def on_one_device(epoch):
+    """`epoch(state, frozen, data, key)` with its inputs moved to the first local device.
+
+    The sample sets and the optimiser state are replicated over the host devices
+    (`to_device`, `init_state`); an epoch without a batch sharding given such inputs runs its
+    whole computation once on every device, at the cost of all of them: on the 2-core machine
+    of 2026-12-25, `train.py demo --stream S1 S4 S12 S13 --train.no-shard` so trained S12 in
+    62 s (Seq-FT) where the sharded epoch took 35 s. Moved to one device it computes them once
+    (`tests/test_training.py`: the same state up to rounding, on one device)."""
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+    def run(state, frozen, data, key):
+        state, frozen, data = jax.device_put((state, frozen, data), device)
+        return epoch(state, frozen, data, key)
+
+    return run
 
 
 # ----- scene-shift augmentation --------------------------------------------------------------

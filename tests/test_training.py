@@ -194,6 +194,32 @@ def test_training_is_deterministic_for_a_seed_and_shards_match_one_device():
                                 atol=1e-5)
 
 
+def test_an_unsharded_stage_epoch_runs_on_one_device_with_the_same_numbers():
+    """`train.shard = False`: the stage epoch moves its replicated inputs to one device
+    (`training.on_one_device`) and gives what the same epoch gives on them replicated, up to
+    rounding (one device's program is compiled apart from the replicated one: 1.5e-8 here)."""
+    data = _tiny_data()
+    train = T.TrainConfig(lr=1e-3, epochs=1, batch_size=8, shard=False, ema=0.9)
+    params = P.init_params(jax.random.key(0), CFG)
+
+    def run(epoch):
+        state = T.init_state(P.init_adapters(jax.random.key(1), CFG), T.make_optimizer(train))
+        for e in range(2):
+            state, m = epoch(state, params, data, jax.random.key(e))
+        return state, m
+
+    one, m1 = run(T.stage_epoch(T.bc_loss(CFG), train))
+    replicated, m2 = run(T.make_train_epoch(T.bc_loss(CFG), T.make_optimizer(train), 8))
+    chex.assert_trees_all_close(jax.device_get(one.trainable),
+                                jax.device_get(replicated.trainable), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(m1["loss"]), np.asarray(m2["loss"]), rtol=1e-6)
+    devices = {d for x in jax.tree.leaves(one) for d in x.sharding.device_set}
+    assert devices == {jax.local_devices()[0]}
+    if len(jax.local_devices()) > 1:  # what the inputs were: every device
+        assert len({d for x in jax.tree.leaves(replicated)
+                    for d in x.sharding.device_set}) == len(jax.local_devices())
+
+
 def test_weight_ema_is_the_bias_corrected_moving_average_of_the_iterates():
     """`with_ema` against the recurrence written out in NumPy: plain SGD on a quadratic, whose
     iterates p_t = p_{t-1} − η·2(p_{t-1} − c) are known in closed form, and their EMA
