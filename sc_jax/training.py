@@ -379,7 +379,10 @@ def on_one_device(epoch):
     whole computation once on every device, at the cost of all of them: on the 2-core machine
     of 2026-12-25, `train.py demo --stream S1 S4 S12 S13 --train.no-shard` so trained S12 in
     62 s (Seq-FT) where the sharded epoch took 35 s. Moved to one device it computes them once
-    (`tests/test_training.py`: the same state up to rounding, on one device)."""
+    (`tests/test_training.py`: the same state up to rounding, on one device); at the `demo`
+    batch of 32 that is no slower than the sharded epoch: `benchmarks/shard_epoch.py`, medians
+    of five beside a training run, one device 0.95×, replicated 1.39× the sharded epoch's time
+    (`reports/shard_epoch_2026-12-25.json`)."""
     device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
 
     def run(state, frozen, data, key):
