@@ -28,6 +28,7 @@ def _routed(tree):
 @pytest.fixture(scope="module")
 def setup():
     pc, params, encoder, data, tc = tiny_stage_setup(SKILLS)
+    tc = dataclasses.replace(tc, ema=0.9)  # the `demo` preset's weight EMA on
     cfg = dataclasses.replace(train_mod.presets()["tiny"][1], train=tc, progress=False)
     m = train_mod.make_method("branchlora", cfg, params, pc, encoder)
     init = [jax.tree.map(np.asarray, l) for l in _routed(m.fresh_adapters(

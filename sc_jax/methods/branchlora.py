@@ -151,11 +151,14 @@ class BranchLoRA(SeqFT):
         learned = base.host_copy(training.ema_params(state, self.train_cfg.ema))
         a_tree = learned["A"] if stage == 0 else frozen["A"]
 
-        def merge(l, a, b, r):
+        def merge(l, a, b, r, m):
+            # The frozen branches as they were, bit for bit: the weight EMA (the `demo`
+            # preset's) of a constant equals it only up to rounding.
+            b = jnp.where(jnp.asarray(m)[:, None, None] > 0, l.B, b)
             return l.replace(A=a, B=b, router=l.router.at[stage].set(r))
 
         new_tree = base.host_copy(jax.tree.map(merge, tree, a_tree, learned["B"],
-                                               learned["router"], is_leaf=_is_routed))
+                                               learned["router"], masks, is_leaf=_is_routed))
         change = jax.tree.map(lambda b0, b1: np.linalg.norm(
             (np.asarray(b1) - b0).reshape(b0.shape[0], -1), axis=1), before, learned["B"])
 
