@@ -33,9 +33,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sc_jax import knowledge, training
 from sc_jax import lora as lora_lib
 from sc_jax import policy as policy_lib
-from sc_jax import training
 from sc_jax.methods import base
 from sc_jax.methods.seqft import SeqFT
 from sc_jax.text import TextEncoder
@@ -175,8 +175,6 @@ class BranchLoRA(SeqFT):
                 "train": history[-1] if history else {},
                 "seconds": float(sum(h["seconds"] for h in history)),
                 "frozen_branches": {"min": min(frozen_counts), "max": max(frozen_counts)}}
-        from sc_jax import knowledge
-
         self.kb.add(knowledge.SkillEntry(
             data.skill_id, data.name, data.embodiment, new_tree, base.constant_gates(self.pc),
             np.zeros((1, 1), np.float32), list(data.phrasings), meta, state=new_masks))
