@@ -125,10 +125,16 @@ def presets() -> dict:
     # the final evaluation's): a probe cost SkillsCrafter 33-48 s of the ≤ 30-min budget, and
     # SkillsCrafter's S18 scored the same at stages 4, 8 and 12 in every run so far
     # (reports/demo_results.md). S17/S18's SR_gt (their best probe) can only fall by it.
+    # Its stage epochs run on one host device (`train.shard = False`, `training.on_one_device`)
+    # rather than split over the two: the two method processes of `--method-processes 2` then
+    # train 0.875× (SkillsCrafter) and 0.83× (Seq-FT) as long per epoch as when both split
+    # their minibatches of 32 over two devices each, four device threads on two cores
+    # (`benchmarks/method_processes.py`, medians of 16 epochs each, side by side;
+    # `reports/method_processes_2026-12-25.json`); one process alone 0.84–1.06×.
     demo = dataclasses.replace(
         paper, run="runs/demo", data=DataConfig(sim_episodes=100, real_episodes=50),
         pretrain=PRE["demo"], open_world_every=8,
-        train=TrainConfig(lr=1e-3, epochs=20, batch_size=32, ema=0.99))
+        train=TrainConfig(lr=1e-3, epochs=20, batch_size=32, ema=0.99, shard=False))
     tiny = dataclasses.replace(  # CI: two skills, tiny everything
         paper, run="runs/tiny", stream=("S13", "S1"), episodes=16, open_world_every=2,
         eval_skills=("S13", "S1", "S17", "S18"),
