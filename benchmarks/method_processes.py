@@ -44,7 +44,6 @@ def _child(method: str, mode: str, rows: int, slots: int, epochs: int, barrier: 
 
     runtime.configure()
     import jax
-    import numpy as np
     from train_throughput import synthetic_samples
 
     from sc_jax import policy as policy_lib
