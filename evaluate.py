@@ -268,8 +268,9 @@ def _kb_base_hash(run: Path, name: str) -> str | None:
 def _oracle_mismatch(cfg, skill: str, odir: Path) -> str | None:
     """How the oracle of `skill` in `odir` was trained differently from a stage of the run
     `cfg` (a `train.RunConfig`): its demonstrations' count or its epochs, learning rate, batch
-    size, weight EMA or scene shift (None: as the run). What the run's stage trains is the oracle of
-    `oracle.config_for` of the run, the one its missing-oracle message gives the command of."""
+    size, weight EMA, scene shift or minibatch sharding (None: as the run). What the run's
+    stage trains is the oracle of `oracle.config_for` of the run, the one its missing-oracle
+    message gives the command of."""
     from sc_jax import oracle as oracle_lib
 
     path = odir / skill / "adapter" / "config.json"
@@ -281,7 +282,7 @@ def _oracle_mismatch(cfg, skill: str, odir: Path) -> str | None:
         return f"{path} has no training record"
     oc = oracle_lib.config_for(cfg.data, cfg.train)
     # The seed is the directory's (`seed<N>`), the rank the oracle's own: neither is compared.
-    checked = ("episodes", "epochs", "lr", "batch_size", "ema", "shift")
+    checked = ("episodes", "epochs", "lr", "batch_size", "ema", "shift", "shard")
     bad = oracle_lib.training_mismatch(oc, skill, 0, o, checked)
     return ", ".join(f"{'demonstrations' if k == 'episodes' else k} {got} (run {want})"
                      for k, got, want in bad) or None

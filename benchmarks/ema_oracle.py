@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     orc = oracle_lib.Oracle(ocfg)
     pc = orc.policy
     opt = ema_optimizer(ocfg.lr, decays)
-    epoch = training.make_train_epoch(orc.loss, opt, ocfg.batch_size, mesh=training.host_mesh())
+    epoch = training.placed_epoch(orc.loss, opt, ocfg.batch_size, ocfg.shard)
     ep_seed = cfg.seed if args.episode_seed is None else args.episode_seed
     for skill in args.skills:
         demos = dataset.load(ocfg.demos, skill)

@@ -56,6 +56,9 @@ class JointConfig:
     ema: float = 0.99  # EMA decay of the weights (0: the last iterate)
     batch_size: int = 32
     shift: float = 0.0  # `training.shift_scenes` half-range (m)
+    # Each minibatch split over the host devices; False (the `demo` preset's since 6cfcfef):
+    # the epoch on one device (`training.placed_epoch`).
+    shard: bool = False
     # LoRA rank of the one adapter; the scale s = α / r stays the base policy's (α = s·r).
     # 8: one skill's adapter; 128: the parameters of SkillsCrafter's 16 rank-8 adapters.
     rank: int = 8
@@ -77,7 +80,7 @@ def oracle_config(cfg: JointConfig) -> oracle_lib.OracleConfig:
         skills=cfg.skills, base=cfg.base, demos=cfg.demos, out=cfg.oracle or "runs/oracle",
         train_episodes=cfg.train_episodes, real_train_episodes=cfg.real_train_episodes,
         epochs=cfg.epochs, lr=cfg.lr, ema=cfg.ema, batch_size=cfg.batch_size, shift=cfg.shift,
-        episodes=cfg.episodes, replan_every=cfg.replan_every, split=cfg.split,
+        shard=cfg.shard, episodes=cfg.episodes, replan_every=cfg.replan_every, split=cfg.split,
         seeds=cfg.seeds, text_cache=cfg.text_cache, progress=cfg.progress)
 
 
@@ -87,7 +90,7 @@ def config_for(data, train, **overrides) -> JointConfig:
     return JointConfig(**{"demos": data.root, "train_episodes": data.sim_episodes,
                           "real_train_episodes": data.real_episodes, "epochs": train.epochs,
                           "lr": train.lr, "batch_size": train.batch_size, "ema": train.ema,
-                          "shift": train.shift, **overrides})
+                          "shift": train.shift, "shard": train.shard, **overrides})
 
 
 def command(cfg: JointConfig) -> str:
@@ -98,7 +101,8 @@ def command(cfg: JointConfig) -> str:
 def training_mismatch(cfg: JointConfig, stored: dict) -> list[tuple[str, object, object]]:
     """Where a cached joint adapter (its `config.json` `"config"`, `stored`) was trained
     otherwise than `cfg` trains it: `(field, stored, cfg's)` for the skills, each skill's
-    demonstrations (`episodes S13`) and the optimisation (epochs, lr, batch size, EMA, shift).
+    demonstrations (`episodes S13`) and the optimisation (epochs, lr, batch size, EMA, shift,
+    sharding; a record without `shard` was trained sharded).
     The rank and the seed are not compared (the seed is the directory's)."""
     oc = oracle_config(cfg)
     data = stored.get("data") if isinstance(stored.get("data"), list) else []
@@ -109,7 +113,8 @@ def training_mismatch(cfg: JointConfig, stored: dict) -> list[tuple[str, object,
     bad += [(f"episodes {s}", got[s], oracle_lib.train_episodes(oc, s))
             for s in cfg.skills if s in got and got[s] != oracle_lib.train_episodes(oc, s)]
     train = stored.get("train") if isinstance(stored.get("train"), dict) else {}
-    optimisation = ("epochs", "lr", "batch_size", "ema", "shift")
+    train = {"shard": oracle_lib.OPTIONAL_TRAIN["shard"], **train}
+    optimisation = ("epochs", "lr", "batch_size", "ema", "shift", "shard")
     bad += [(k, train.get(k), getattr(cfg, k)) for k in optimisation
             if train.get(k) != getattr(cfg, k)]
     return bad
@@ -149,8 +154,7 @@ class Joint:
                                               lora_alpha=o.policy.lora_scale * cfg.rank)
             loss = training.shifted_loss(training.bc_loss(self.policy, train="adapters"),
                                          cfg.shift)
-            self.epoch = training.make_train_epoch(loss, o.opt, cfg.batch_size,
-                                                   mesh=training.host_mesh())
+            self.epoch = training.placed_epoch(loss, o.opt, cfg.batch_size, cfg.shard)
             self.template = jax.eval_shape(
                 lambda: policy_lib.init_adapters(jax.random.key(0), self.policy))
         self._adapters: dict[int, tuple[object, dict]] = {}  # per seed, once loaded
@@ -186,7 +190,8 @@ class Joint:
                 "data": [{"skill": d.skill_id, "sha256": d.meta["sha256"],
                           "episodes": d.num_episodes} for d in demos],
                 "train": {"epochs": c.epochs, "lr": c.lr, "batch_size": c.batch_size,
-                          "rank": c.rank, "ema": c.ema, "shift": c.shift, "seed": seed}}
+                          "rank": c.rank, "ema": c.ema, "shift": c.shift, "seed": seed,
+                          **({} if c.shard else {"shard": False})}}
 
     def adapter(self, seed: int) -> tuple[object, dict]:
         """The joint adapters of `seed` (trained, or served from their checkpoint) and their

@@ -54,6 +54,10 @@ class OracleConfig:
     # Half-range (m) of the random scene shift of each training sample (`training.shift_scenes`;
     # 0: none). A stream run's `train.shift` (`config_for`).
     shift: float = 0.0
+    # Split each minibatch over the host devices (False: the epoch on one device,
+    # `training.placed_epoch`). A stream run's `train.shard` (`config_for`): the `demo` preset
+    # trains on one device since 6cfcfef, which sums the gradients in another order.
+    shard: bool = True
     rank: int = 8  # LoRA rank r (SPEC §2)
     episodes: int = 200  # evaluation episodes per policy
     replan_every: int = 1  # receding horizon (see reports/oracle.md for the measurement)
@@ -72,13 +76,13 @@ def config_for(data, train, **overrides) -> OracleConfig:
     return OracleConfig(**{"demos": data.root, "train_episodes": data.sim_episodes,
                            "real_train_episodes": data.real_episodes, "epochs": train.epochs,
                            "lr": train.lr, "batch_size": train.batch_size, "ema": train.ema,
-                           "shift": train.shift,
+                           "shift": train.shift, "shard": train.shard,
                            **overrides})
 
 
 # Fields of the cached LoRAs' training record written only when set: the oracles cached before
 # the field existed keep their key. `read_train_key` fills them back in at their defaults.
-OPTIONAL_TRAIN = {"ema": 0.0, "shift": 0.0}
+OPTIONAL_TRAIN = {"ema": 0.0, "shift": 0.0, "shard": True}
 
 
 def train_key(cfg: OracleConfig, skill: str, seed: int) -> dict:
@@ -196,8 +200,7 @@ class Oracle:
         self.opt = training.make_optimizer(cfg)  # Adam at cfg.lr, the EMA of cfg.ema
         self.loss = training.shifted_loss(training.bc_loss(self.policy, train="adapters"),
                                           cfg.shift)
-        self.epoch = training.make_train_epoch(self.loss, self.opt, cfg.batch_size,
-                                               mesh=training.host_mesh())
+        self.epoch = training.placed_epoch(self.loss, self.opt, cfg.batch_size, cfg.shard)
         self.template = jax.eval_shape(
             lambda: policy_lib.init_adapters(jax.random.key(0), self.policy, cfg.rank))
         self.shapes: dict[str, int] | None = None  # sample-set shape shared by skills
@@ -288,8 +291,7 @@ class Oracle:
         opt, epoch = self.opt, self.epoch
         if optimizer is not None:
             opt = training.with_ema(optimizer, c.ema)
-            epoch = training.make_train_epoch(self.loss, opt, c.batch_size,
-                                              mesh=training.host_mesh())
+            epoch = training.placed_epoch(self.loss, opt, c.batch_size, c.shard)
         state = training.init_state(adapters, opt)
         state, hist = training.fit(epoch, state, self.params, data, k_fit,
                                    train_epochs(c, skill),

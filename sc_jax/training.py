@@ -366,9 +366,17 @@ def stage_epoch(loss_fn: LossFn, train: TrainConfig):
     shifted by `train.shift` (`shifted_loss`) with the configured optimiser
     (`make_optimizer`), batch size and host sharding (`train.shard`; without it the epoch
     runs on one device, `on_one_device`)."""
-    epoch = make_train_epoch(shifted_loss(loss_fn, train.shift), make_optimizer(train),
-                             train.batch_size, mesh=host_mesh() if train.shard else None)
-    return epoch if train.shard else on_one_device(epoch)
+    return placed_epoch(shifted_loss(loss_fn, train.shift), make_optimizer(train),
+                        train.batch_size, train.shard)
+
+
+def placed_epoch(loss_fn: LossFn, optimizer: optax.GradientTransformation, batch_size: int,
+                 shard: bool):
+    """`make_train_epoch`, each minibatch split over the host devices (`shard`) or the whole
+    epoch on one device (`on_one_device`)."""
+    if shard:
+        return make_train_epoch(loss_fn, optimizer, batch_size, mesh=host_mesh())
+    return on_one_device(make_train_epoch(loss_fn, optimizer, batch_size))
 
 
 def on_one_device(epoch):

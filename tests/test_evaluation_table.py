@@ -102,7 +102,7 @@ def test_provenance_line_in_the_report():
     assert "computed on" not in evaluation.markdown({"m": _result(ps, 1.0)})
 
 
-def _fake_run(root, name, seed, asr, base_hash="ab" * 32, ema=0.0):
+def _fake_run(root, name, seed, asr, base_hash="ab" * 32, ema=0.0, shard=True):
     """A run directory as train.py and evaluate.py leave it, for what --compare reads."""
     import dataclasses
     import json
@@ -120,7 +120,7 @@ def _fake_run(root, name, seed, asr, base_hash="ab" * 32, ema=0.0):
         data=dataclasses.replace(train.DataConfig(), root="data/demos", sim_episodes=100,
                                  real_episodes=50),
         train=dataclasses.replace(train.TrainConfig(), epochs=10, lr=1e-3, batch_size=32,
-                                  ema=ema))
+                                  ema=ema, shard=shard))
     (run / "progress.json").write_text(json.dumps({"config": train.config_dict(cfg)}))
     ps = {s: {"asr": a, "ci95": (0.0, 1.0), "sr_gt": a, "fr": 0.0} for s, a in asr.items()}
     (run / "results.json").write_text(json.dumps({"skillscrafter": _result(ps, 1.0)}))
@@ -128,7 +128,7 @@ def _fake_run(root, name, seed, asr, base_hash="ab" * 32, ema=0.0):
 
 
 def _fake_oracle(root, seed, success, base="ab" * 8, epochs=10, ema=None, episodes=None,
-                 shift=None):
+                 shift=None, shard=True):
     """Oracle caches as `sc_jax.oracle` leaves them; `episodes`: each skill's demonstrations
     (default: the fake run's, 100 per Franka and 50 per UR5 skill)."""
     import json
@@ -138,9 +138,9 @@ def _fake_oracle(root, seed, success, base="ab" * 8, epochs=10, ema=None, episod
         (d / "adapter").mkdir(parents=True)
         (d / "eval.json").write_text(json.dumps({"config": {"base": base},
                                                  "oracle": {"success": p, "n": 200}}))
-        # As `Oracle.adapter_config` writes it: "ema" and "shift" only when set.
+        # As `Oracle.adapter_config` writes it: "ema", "shift" and "shard" only when set.
         train = {"epochs": epochs, "lr": 1e-3, "batch_size": 32, **({"ema": ema} if ema else {}),
-                 **({"shift": shift} if shift else {})}
+                 **({"shift": shift} if shift else {}), **({} if shard else {"shard": False})}
         (d / "adapter" / "config.json").write_text(json.dumps(
             {"config": {"data": {"episodes": episodes or (50 if s in ("S13", "S14") else 100)},
                         "train": train}}))
@@ -201,6 +201,14 @@ def test_compare_against_the_oracle_of_each_runs_seed(tmp_path, capsys):
     _fake_oracle(tmp_path / "shift", 0, {"S1": 0.4, "S2": 0.2}, shift=0.03)
     with pytest.raises(ValueError, match=r"not trained as .*: shift 0.03 \(run 0.0\)"):
         evaluate.oracle_comparison([a], str(tmp_path / "shift"))
+    # A run of one-device epochs (the `demo` preset's) against an oracle trained sharded: the
+    # gradients are summed otherwise, so it is refused; its own oracle is compared.
+    one = _fake_run(tmp_path, "one", 0, {"S1": 0.5, "S2": 0.1}, shard=False)
+    with pytest.raises(ValueError, match=r"not trained as .*: shard True \(run False\)"):
+        evaluate.oracle_comparison([one], str(orc))
+    _fake_oracle(tmp_path / "one_device", 0, {"S1": 0.4, "S2": 0.2}, shard=False)
+    assert "| one/skillscrafter | 0 | 2 | 30.0 | 30.0 | 1.00 | 200 |" in (
+        evaluate.oracle_comparison([one], str(tmp_path / "one_device")))
     # The demonstrations are counted by embodiment: a UR5 skill's oracle trains on the run's
     # 50, a Franka skill's on its 100.
     c = _fake_run(tmp_path, "c", 0, {"S1": 0.5, "S13": 0.1})

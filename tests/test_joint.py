@@ -18,9 +18,9 @@ def test_joint_defaults_are_the_demo_preset():
     assert c.skills == demo.stream and c.base == demo.pretrain.out and c.demos == demo.data.root
     assert (c.train_episodes, c.real_train_episodes) == (demo.data.sim_episodes,
                                                          demo.data.real_episodes)
-    assert (c.epochs, c.lr, c.batch_size, c.ema, c.shift) == (
+    assert (c.epochs, c.lr, c.batch_size, c.ema, c.shift, c.shard) == (
         demo.train.epochs, demo.train.lr, demo.train.batch_size, demo.train.ema,
-        demo.train.shift)
+        demo.train.shift, demo.train.shard)
     assert (c.episodes, c.replan_every, c.text_cache) == (demo.episodes, demo.replan_every,
                                                           demo.text_cache)
     # …and its oracle is the run's per-skill oracle (`oracle.config_for`, what

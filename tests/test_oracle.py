@@ -104,19 +104,27 @@ def test_config_for_takes_the_run_data_size_and_optimisation():
     # The run's weight EMA goes with it (default 0: the last iterate, SPEC §7).
     assert cfg.ema == 0.0
     assert oracle.config_for(data, dataclasses.replace(opt, ema=0.99)).ema == 0.99
+    # …and its minibatch sharding (the `demo` preset trains on one device).
+    assert cfg.shard is True
+    assert oracle.config_for(data, dataclasses.replace(opt, shard=False)).shard is False
 
 
 def test_train_key_writes_the_optional_fields_only_when_set():
-    """The cached LoRAs' training record: "ema" and "shift" only when set (the oracles cached
-    before those fields keep their key), read back at their defaults when absent."""
+    """The cached LoRAs' training record: "ema", "shift" and "shard" only when set (the oracles
+    cached before those fields keep their key), read back at their defaults when absent."""
     cfg = oracle.OracleConfig(epochs=7, real_epochs=3, lr=2e-3, batch_size=16)
     assert oracle.train_key(cfg, "S2", 4) == {"epochs": 7, "lr": 2e-3, "batch_size": 16,
                                               "rank": 8, "seed": 4}
     assert oracle.train_key(cfg, "S14", 0)["epochs"] == 3
     key = oracle.train_key(dataclasses.replace(cfg, ema=0.99, shift=0.03), "S2", 4)
     assert (key["ema"], key["shift"]) == (0.99, 0.03)
-    assert oracle.read_train_key({"epochs": 7}) == {"epochs": 7, "ema": 0.0, "shift": 0.0}
-    assert oracle.read_train_key(key) == key
+    assert oracle.read_train_key({"epochs": 7}) == {"epochs": 7, "ema": 0.0, "shift": 0.0,
+                                                    "shard": True}
+    assert oracle.read_train_key(key) == {**key, "shard": True}
+    one = oracle.train_key(dataclasses.replace(cfg, shard=False), "S2", 4)
+    assert one == {"epochs": 7, "lr": 2e-3, "batch_size": 16, "rank": 8, "seed": 4,
+                   "shard": False}
+    assert oracle.read_train_key(one)["shard"] is False
 
 
 def test_training_mismatch_lists_the_fields_trained_otherwise():
@@ -134,6 +142,9 @@ def test_training_mismatch_lists_the_fields_trained_otherwise():
     assert oracle.training_mismatch(cfg, "S14", 2, stored, ("episodes", "lr")) == []
     ema = dataclasses.replace(cfg, ema=0.99)
     assert oracle.training_mismatch(ema, "S14", 1, stored) == [("ema", 0.0, 0.99)]
+    # …and one cached before the `demo` preset's one-device epochs was trained sharded.
+    one = dataclasses.replace(cfg, shard=False)
+    assert oracle.training_mismatch(one, "S14", 1, stored) == [("shard", True, False)]
     assert oracle.training_mismatch(cfg, "S14", 1, {"data": {}, "train": {"epochs": 3}}) == [
         ("episodes", None, 30), ("lr", None, 2e-3), ("batch_size", None, 16), ("rank", None, 8),
         ("seed", None, 1)]
