@@ -456,6 +456,7 @@ def write_report(cfg: OracleConfig, base_id: str) -> str:
         f"Franka skill and {real} per UR5 skill from `{cfg.demos}`, {epochs} epochs, "
         f"lr {cfg.lr:g}, batch {cfg.batch_size}, rank {cfg.rank}"
         f"{f', the EMA of the weights at decay {cfg.ema:g}' if cfg.ema else ', the last iterate'}"
+        f"{'' if cfg.shard else ', each epoch on one host device'}"
         "). Success rates in % over "
         "vectorised episodes with held-out instruction phrasings (`split=test`), the same "
         "episodes for all three policies within a seed; each seed draws its own LoRA init, "

@@ -76,6 +76,9 @@ def test_summary_pools_seeds_and_averages_stream_skills(tmp_path):
     assert "rank 8, the last iterate)" in text
     ema = oracle.write_report(dataclasses.replace(cfg, ema=0.99), "b")
     assert "rank 8, the EMA of the weights at decay 0.99)" in ema
+    # …and whether each epoch ran on one host device (the `demo` preset's) or split over them.
+    one = oracle.write_report(dataclasses.replace(cfg, ema=0.99, shard=False), "b")
+    assert "decay 0.99, each epoch on one host device)" in one
 
 
 def test_ur5_skills_take_their_own_data_size():
