@@ -44,18 +44,14 @@ def _child(method: str, mode: str, rows: int, slots: int, epochs: int, barrier: 
 
     runtime.configure()
     import jax
-    from train_throughput import synthetic_samples
+    from train_throughput import demo_stage_problem
 
     from sc_jax import policy as policy_lib
     from sc_jax import training
     from sc_jax.methods import base
     from sc_jax.methods import skillscrafter as sc
 
-    pc = policy_lib.PRESETS["default"]
-    data = synthetic_samples(pc, n=rows, slots=slots)
-    params = policy_lib.init_params(jax.random.key(0), pc)
-    tc = training.TrainConfig(lr=1e-3, epochs=1, batch_size=32, ema=0.99,
-                              shard=mode == "sharded")
+    pc, data, params, tc = demo_stage_problem(rows, slots, shard=mode == "sharded")
     if method == "skillscrafter":
         cfg = sc.SkillsCrafterConfig()
         prev = [policy_lib.init_adapters(jax.random.key(10 + i), pc) for i in range(8)]

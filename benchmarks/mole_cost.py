@@ -38,17 +38,14 @@ def main() -> None:
     runtime.configure()
     import jax
     import numpy as np
-    from train_throughput import synthetic_samples
+    from train_throughput import demo_stage_problem
 
     from sc_jax import policy as policy_lib
     from sc_jax import training
     from sc_jax.methods import branchlora as bl
     from sc_jax.methods import mole
 
-    pc = policy_lib.PRESETS["default"]
-    data = synthetic_samples(pc, n=args.rows, slots=args.slots)
-    params = policy_lib.init_params(jax.random.key(0), pc)
-    tc = training.TrainConfig(lr=1e-3, epochs=1, batch_size=32, ema=0.99)
+    pc, data, params, tc = demo_stage_problem(args.rows, args.slots)
     epoch = training.stage_epoch(training.bc_loss(pc), tc)
     layouts = mole.variants(pc.num_layers)
     trees = {"lora": policy_lib.init_adapters(jax.random.key(1), pc)}

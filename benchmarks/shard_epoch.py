@@ -37,15 +37,12 @@ def main() -> None:
 
     import jax
     import numpy as np
-    from train_throughput import synthetic_samples
+    from train_throughput import demo_stage_problem
 
     from sc_jax import policy as policy_lib
     from sc_jax import training
 
-    pc = policy_lib.PRESETS["default"]
-    data = synthetic_samples(pc, n=args.rows, slots=args.slots)
-    params = policy_lib.init_params(jax.random.key(0), pc)
-    sharded = training.TrainConfig(lr=1e-3, epochs=1, batch_size=args.batch, ema=0.99)
+    pc, data, params, sharded = demo_stage_problem(args.rows, args.slots, args.batch)
     unsharded = dataclasses.replace(sharded, shard=False)
     loss = training.bc_loss(pc)
     epochs = {

@@ -65,6 +65,17 @@ def synthetic_samples(config: policy_lib.PolicyConfig, n: int = CAPACITY,
     return training.to_device(host, capacity=n, slots=slots)
 
 
+def demo_stage_problem(rows: int, slots: int, batch: int = 32, **train):
+    """`(policy config, samples, base params, TrainConfig)` of a stage-epoch benchmark: the
+    default policy, `rows` synthetic samples in `slots` object slots, a random base and the
+    `demo` preset's optimisation (Adam 1e-3, weight EMA 0.99, one epoch of minibatches of
+    `batch`); `train`: other `TrainConfig` fields (e.g. `shard`)."""
+    config = policy_lib.PRESETS["default"]
+    return (config, synthetic_samples(config, n=rows, slots=slots),
+            policy_lib.init_params(jax.random.key(0), config),
+            training.TrainConfig(lr=1e-3, epochs=1, batch_size=batch, ema=0.99, **train))
+
+
 # ----- the same forward pass in plain jax.numpy ----------------------------------------------
 def _ln(x, p, eps):
     m = jnp.mean(x, -1, keepdims=True)
