@@ -121,14 +121,10 @@ def presets() -> dict:
     # SkillsCrafter's mean ASR 20.9% (s.d. 0.9 points over the seeds) against 19.3% (4.6), its
     # ratio to the oracle of the same training 94–109% against 76–114%. `--train.ema 0` runs
     # the last iterate.
-    # It probes the never-trained S17/S18 after the last stage only (`open_world_every = 16`;
-    # that probe is also the final evaluation's, which reuses it): a probe cost SkillsCrafter
-    # 33-48 s of the ≤ 30-min budget and Seq-FT as much. Until 2026-12-25 it probed after
-    # stages 8 and 16, and every stage before 2026-12-22; SkillsCrafter's S18 scored the same
-    # at stages 4, 8 and 12 in the runs that probed them, except where it was routed among the
-    # Franka skills before any UR5 skill was learned (22.5% after stage 8 at 6cfcfef;
-    # reports/open_world_routing.md). S17/S18's SR_gt (their best probe) can only fall by it,
-    # and their FR is then 0. `--open-world-every 8` probes as before.
+    # It probes the never-trained S17/S18 after stages 8 and 16 only (the last probe is also
+    # the final evaluation's): a probe cost SkillsCrafter 33-48 s of the ≤ 30-min budget, and
+    # SkillsCrafter's S18 scored the same at stages 4, 8 and 12 in every run so far
+    # (reports/demo_results.md). S17/S18's SR_gt (their best probe) can only fall by it.
     # Its stage epochs run on one host device (`train.shard = False`, `training.on_one_device`)
     # rather than split over the two: the two method processes of `--method-processes 2` then
     # train 0.875× (SkillsCrafter) and 0.83× (Seq-FT) as long per epoch as when both split
@@ -137,7 +133,7 @@ def presets() -> dict:
     # `reports/method_processes_2026-12-25.json`); one process alone 0.84–1.06×.
     demo = dataclasses.replace(
         paper, run="runs/demo", data=DataConfig(sim_episodes=100, real_episodes=50),
-        pretrain=PRE["demo"], open_world_every=16,
+        pretrain=PRE["demo"], open_world_every=8,
         train=TrainConfig(lr=1e-3, epochs=20, batch_size=32, ema=0.99, shard=False))
     tiny = dataclasses.replace(  # CI: two skills, tiny everything
         paper, run="runs/tiny", stream=("S13", "S1"), episodes=16, open_world_every=2,

@@ -356,20 +356,17 @@ def test_demonstrations_are_reused_only_if_made_as_configured():
     # sets its own batch): a run made before is not resumed on other data. `demo`'s changed
     # again with its S17/S18 probes after stages 8 and 16 only (29624ab), and with its weight
     # EMA (0.99), and with its 20 epochs per stage (2eaa6f2), and with its stage epochs on one
-    # device (6cfcfef), and with its S17/S18 probe after the last stage only; `--open-world-every
-    # 8` gives back the hash of the one-device runs, with `--train.shard` too that of the
-    # 20-epoch runs before them, with `--train.epochs 10` too that of the EMA runs made before,
-    # with `--train.ema 0` that of the runs before those.
+    # device (6cfcfef); `--train.shard` gives back the hash of the 20-epoch runs before that,
+    # with `--train.epochs 10` too that of the EMA runs made before, with `--train.ema 0` that
+    # of the runs before those.
     presets = train_mod.presets()
     assert {k: train_mod.stream_hash(v[1]) for k, v in presets.items()} == {
-        "demo": "229c0e31083a8b53", "paper": "8d2f4db32aa1323f", "tiny": "b248f1ca69fcba70"}
+        "demo": "13bb065b63f92ece", "paper": "8d2f4db32aa1323f", "tiny": "b248f1ca69fcba70"}
     demo_train = presets["demo"][1].train
 
     def demo_with(**train):
-        return dataclasses.replace(presets["demo"][1], open_world_every=8,
+        return dataclasses.replace(presets["demo"][1],
                                    train=dataclasses.replace(demo_train, **train))
-
-    assert train_mod.stream_hash(demo_with()) == "13bb065b63f92ece"
 
     assert train_mod.stream_hash(demo_with(shard=True)) == "72d2456a8296a54a"
     assert train_mod.stream_hash(demo_with(shard=True, epochs=10)) == "5951ce4f07435e67"
