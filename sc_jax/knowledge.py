@@ -217,7 +217,7 @@ class KnowledgeBase:
     @classmethod
     def load(cls, root: str | Path, adapter_template: Any, gate_template: Any,
              base_hash: str | None = None, version: str | None = None,
-             state_template: Any = None) -> KnowledgeBase:
+             state_template: Any = None, method: str | None = None) -> KnowledgeBase:
         """Load the newest (or a named) version.
 
         Args:
@@ -228,6 +228,10 @@ class KnowledgeBase:
           state_template: the structure of the entries' `state` (None: every entry's state is
             None, whatever was stored); an entry saved without one fails with
             `KnowledgeError`.
+          method: if given, the name of the method that will use it: a knowledge base whose
+            config names another method fails with `KnowledgeError` (one without a method
+            name loads). Seq-FT, LwF and EWC store adapters of the same shapes, so without
+            this one would load as another silently.
         """
         d, manifest = read_manifest(root, version)
         if manifest.get("format") != FORMAT or manifest.get("version") != FORMAT_VERSION:
@@ -237,6 +241,10 @@ class KnowledgeBase:
             raise KnowledgeError(
                 f"{d} was learned on base model {manifest['base_hash'][:12]}…, not on the given "
                 f"base {base_hash[:12]}…; load the base it was trained with")
+        stored = (manifest.get("config") or {}).get("method")
+        if method is not None and stored is not None and stored != method:
+            raise KnowledgeError(f"{d} is a knowledge base of method {stored!r}, not of "
+                                 f"{method!r}")
         kb = cls(manifest["base_hash"], manifest.get("config"))
         for s in manifest["skills"]:
             path = d / s["file"]

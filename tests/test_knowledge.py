@@ -115,6 +115,21 @@ def test_corrupt_file_and_other_base_fail_clearly(tmp_path, kb):
         K.KnowledgeBase.load(tmp_path / "nowhere", *_templates(kb))
 
 
+def test_another_methods_knowledge_base_fails_clearly(tmp_path, kb):
+    """Seq-FT, LwF and EWC store adapters of the same shapes: the method named in the config
+    is what tells their knowledge bases apart. One without a method name (the fixture's, or
+    one written before the name was stored) loads for any method."""
+    kb.save(tmp_path / "unnamed")
+    assert len(K.KnowledgeBase.load(tmp_path / "unnamed", *_templates(kb), method="lwf")) == 3
+    named = K.KnowledgeBase("base123", {"method": "seqft", "rank": 2}, kb.entries)
+    named.save(tmp_path / "seqft")
+    back = K.KnowledgeBase.load(tmp_path / "seqft", *_templates(kb), method="seqft")
+    assert back.config["method"] == "seqft" and len(back) == 3
+    assert len(K.KnowledgeBase.load(tmp_path / "seqft", *_templates(kb))) == 3  # no check
+    with pytest.raises(K.KnowledgeError, match="of method 'seqft', not of 'lwf'"):
+        K.KnowledgeBase.load(tmp_path / "seqft", *_templates(kb), method="lwf")
+
+
 def test_wrong_template_shape_fails_clearly(tmp_path, kb):
     kb.save(tmp_path)
     bad = {"layer_0": {"q": L.LoRA(jnp.zeros((3, 6)), jnp.zeros((5, 3)))},

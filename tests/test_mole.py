@@ -5,6 +5,7 @@ knowledge base round trip. Synthetic data on a tiny random base: the arithmetic,
 they learn."""
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -174,10 +175,22 @@ def test_save_and_load_restore_the_same_mixture(learned, tmp_path):
         assert isinstance(a, lora_lib.Routed) and a.top_k == b.top_k
         for f in ("A", "B", "router"):
             np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
-    # Another layout cannot load it: HydraLoRA's shapes differ, Dense MoLE's top-k only
-    with pytest.raises(knowledge.KnowledgeError, match=r"stored shape \(16, 8, 32\)"):
+    # Another method cannot load it (HydraLoRA's shapes differ, Dense MoLE's top-k only): the
+    # manifest names the method, and a knowledge base of this name but another layout is
+    # refused too.
+    with pytest.raises(knowledge.KnowledgeError, match="of method 'sparse_mole', not of "
+                                                       "'hydralora'"):
         train_mod.make_method("hydralora", cfg, params, pc, encoder).load(tmp_path / "kb")
-    with pytest.raises(knowledge.KnowledgeError, match="of 'sparse_mole'.*not of 'dense_mole'"):
+    with pytest.raises(knowledge.KnowledgeError, match="of method 'sparse_mole', not of "
+                                                       "'dense_mole'"):
         train_mod.make_method("dense_mole", cfg, params, pc, encoder).load(tmp_path / "kb")
+    manifest = tmp_path / "kb" / (tmp_path / "kb" / knowledge.LATEST).read_text().strip() \
+        / knowledge.MANIFEST
+    raw = json.loads(manifest.read_text())
+    raw["config"]["mole"]["top_k"] = 0
+    manifest.write_text(json.dumps(raw))
+    with pytest.raises(knowledge.KnowledgeError, match="of 'sparse_mole'.*top_k': 0.*not of "
+                                                       "'sparse_mole'"):
+        train_mod.make_method("sparse_mole", cfg, params, pc, encoder).load(tmp_path / "kb")
     with pytest.raises(ValueError, match="unknown MoLE variant"):
         MoLE(pc, params, cfg.train, encoder, variant="moe")

@@ -807,6 +807,12 @@ def test_lwf_is_seqft_distilled_from_its_last_adapter(two_stage_data, encoder, t
     assert back.describe()["temperature"] == 2.0 and len(back.kb) == 2
     for a, b in zip(jax.tree.leaves(back.adapters), jax.tree.leaves(lwf.adapters), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # Seq-FT's adapters have LwF's shapes: only the manifest's method name tells them apart.
+    for other in ("seqft", "skillscrafter"):
+        with pytest.raises(knowledge.KnowledgeError, match="of method 'lwf', not of "
+                                                           f"'{other}'"):
+            train_mod.make_method(other, dataclasses.replace(cfg, train=tc), params, pc,
+                                  encoder).load(tmp_path / "kb")
 
 
 def test_olora_trains_fresh_orthogonal_adapters_and_routes_top_1(two_stage_data, encoder):

@@ -103,7 +103,7 @@ class SeqFT:
         self.kb = knowledge.KnowledgeBase.load(
             directory, self.fresh_adapters(jax.random.key(0)),
             base.constant_gates(self.pc), base_hash=knowledge.tree_hash(self.base),
-            state_template=self.state_template())
+            state_template=self.state_template(), method=self.name)
 
 
 @functools.lru_cache(maxsize=8)

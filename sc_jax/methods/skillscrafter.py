@@ -389,7 +389,8 @@ class SkillsCrafter:
         pc = self.pc
         self.kb = knowledge.KnowledgeBase.load(
             directory, policy_lib.init_adapters(jax.random.key(0), pc),
-            base.constant_gates(pc), base_hash=knowledge.tree_hash(self.base), version=version)
+            base.constant_gates(pc), base_hash=knowledge.tree_hash(self.base), version=version,
+            method=self.name)
         self._params_cache = None
 
 
