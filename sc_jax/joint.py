@@ -112,8 +112,8 @@ def training_mismatch(cfg: JointConfig, stored: dict) -> list[tuple[str, object,
         bad.append(("skills", " ".join(sorted(got, key=str)), " ".join(sorted(cfg.skills))))
     bad += [(f"episodes {s}", got[s], oracle_lib.train_episodes(oc, s))
             for s in cfg.skills if s in got and got[s] != oracle_lib.train_episodes(oc, s)]
-    train = oracle_lib.read_train_key(stored.get("train") if isinstance(stored.get("train"),
-                                                                        dict) else {})
+    train = stored.get("train")
+    train = oracle_lib.read_train_key(train if isinstance(train, dict) else {})
     optimisation = ("epochs", "lr", "batch_size", "ema", "shift", "shard")
     bad += [(k, train.get(k), getattr(cfg, k)) for k in optimisation
             if train.get(k) != getattr(cfg, k)]

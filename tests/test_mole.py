@@ -184,11 +184,9 @@ def test_save_and_load_restore_the_same_mixture(learned, tmp_path):
     with pytest.raises(knowledge.KnowledgeError, match="of method 'sparse_mole', not of "
                                                        "'dense_mole'"):
         train_mod.make_method("dense_mole", cfg, params, pc, encoder).load(tmp_path / "kb")
-    manifest = tmp_path / "kb" / (tmp_path / "kb" / knowledge.LATEST).read_text().strip() \
-        / knowledge.MANIFEST
-    raw = json.loads(manifest.read_text())
+    version, raw = knowledge.read_manifest(tmp_path / "kb")
     raw["config"]["mole"]["top_k"] = 0
-    manifest.write_text(json.dumps(raw))
+    (version / knowledge.MANIFEST).write_text(json.dumps(raw))
     with pytest.raises(knowledge.KnowledgeError, match="of 'sparse_mole'.*top_k': 0.*not of "
                                                        "'sparse_mole'"):
         train_mod.make_method("sparse_mole", cfg, params, pc, encoder).load(tmp_path / "kb")

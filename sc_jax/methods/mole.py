@@ -117,12 +117,12 @@ class MoLE(SeqFT):
         return init_routed_adapters(key, self.pc, self.mole)
 
     def load(self, directory: str | Path) -> None:
-        """`SeqFT.load`, refusing another layout's knowledge base: Dense and Sparse MoLE have
-        the same shapes and differ in `top_k` only, which the arrays do not show."""
+        """`SeqFT.load` (which refuses another method's knowledge base), refusing also one of
+        this name but another layout: the arrays show the experts' shapes, not `top_k`."""
         super().load(directory)
         stored, want = self.kb.config.get("method"), self.name
         layout, want_layout = self.kb.config.get("mole"), self.describe()["mole"]
-        if stored != want or layout != want_layout:
+        if layout != want_layout:
             raise knowledge.KnowledgeError(
                 f"{directory}: a knowledge base of {stored!r} {layout}, not of {want!r} "
                 f"{want_layout}")
